@@ -1,0 +1,331 @@
+"""Extended Kalman filter and Rauch-Tung-Striebel smoother.
+
+Model (DESIGN.md): ``s_{t+1} = f(s_t, a_t) + v``, ``v ~ N(0, Q)``;
+``o_t = g(s_t) + w``, ``w ~ N(0, R)``; ``s_0 ~ N(mu0, Sigma0)``.
+
+Filter, for ``t = 0..T`` (the prior at ``t = 0`` is ``N(mu0, Sigma0)``)::
+
+    predict   m^-_{t+1} = f(m_t, a_t)           F_t = df/ds (m_t, a_t)
+              P^-_{t+1} = F_t P_t F_t^T + Q
+    update    y = o - g(m^-)    H = dg/ds (m^-)    S = H P^- H^T + R
+              K = P^- H^T S^{-1}                   (Cholesky solve)
+              m = m^- + K y
+              P = (I - K H) P^- (I - K H)^T + K R K^T     (Joseph form)
+              log p(o_t | o_{0:t-1}) = log N(y; 0, S)
+
+The filtered lag-one covariance is ``Cov(s_{t+1}, s_t | o_{0:t+1}) =
+(I - K_{t+1} H_{t+1}) F_t P_t``. The smoother runs backward from ``t = T-1``
+reusing the filter's Jacobians ``F_t`` and predictions::
+
+    G_t   = P_t F_t^T (P^-_{t+1})^{-1}
+    m^s_t = m_t + G_t (m^s_{t+1} - m^-_{t+1})
+    P^s_t = P_t + G_t (P^s_{t+1} - P^-_{t+1}) G_t^T
+    Cov(s_{t+1}, s_t | o_{0:T}) = P^s_{t+1} G_t^T
+
+NaN entries of an observation are not observed: their rows of ``H`` and
+entries of ``y`` are zeroed and ``R`` is padded with an identity there, which
+gives exactly the update and log-likelihood of the observed sub-vector (a row
+of NaN: prediction only). For a linear-Gaussian model all of this is the exact
+Kalman filter and RTS smoother.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.typing import ArrayLike
+
+from embrl_jax import linalg
+from embrl_jax.ssm import (
+    GaussianSSM,
+    check_ssm,
+    check_trajectory,
+    masked_observation_cov,
+    missing_log_norm,
+    observation_mask,
+)
+
+
+class GaussianBelief(NamedTuple):
+    """The filter's belief at one time step, ``N(mean, cov)``."""
+
+    mean: jax.Array  # (D,)
+    cov: jax.Array  # (D, D)
+
+
+class GaussianFilterResult(NamedTuple):
+    """Output of ``extended_kalman_filter``.
+
+    The first four fields are the public contract; the last three are the
+    filter's intermediate quantities, kept so the smoother need not recompute
+    them.
+    """
+
+    means: jax.Array  # (T+1, D) E[s_t | o_{0:t}]
+    covs: jax.Array  # (T+1, D, D) Cov(s_t | o_{0:t})
+    cross_covs: jax.Array  # (T, D, D) Cov(s_{t+1}, s_t | o_{0:t+1})
+    log_likelihood: jax.Array  # () log p(o_{0:T} | a) under the linearization
+    predicted_means: jax.Array  # (T, D) f(m_t, a_t)
+    predicted_covs: jax.Array  # (T, D, D) F_t P_t F_t^T + Q
+    transition_jacobians: jax.Array  # (T, D, D) F_t
+
+
+class GaussianPosterior(NamedTuple):
+    """Smoothed marginals and lag-one covariances, ``q(s_{0:T})`` as a Gaussian Markov chain."""
+
+    means: jax.Array  # (T+1, D) E[s_t | o_{0:T}]
+    covs: jax.Array  # (T+1, D, D) Cov(s_t | o_{0:T})
+    cross_covs: jax.Array  # (T, D, D) Cov(s_{t+1}, s_t | o_{0:T})
+    log_likelihood: jax.Array  # () the filter's log p(o_{0:T} | a)
+
+
+def linearize(fn, *args):
+    """Returns ``(fn(*args), d fn / d args[0])`` from one forward-mode pass."""
+    jac, value = jax.jacfwd(lambda x: (fn(x, *args[1:]),) * 2, has_aux=True)(args[0])
+    return value, jac
+
+
+def _predict(ssm: GaussianSSM, mean, cov, action):
+    """Prediction step: returns ``(m^-, P^-, F)``."""
+    pred_mean, jac = linearize(ssm.transition_fn, mean, action)
+    pred_cov = linalg.symmetrize(jac @ cov @ jac.T + ssm.transition_cov)
+    return pred_mean, pred_cov, jac
+
+
+def _update(ssm: GaussianSSM, mean, cov, observation):
+    """Update step: returns ``(m, P, log p(o | past), I - K H)``."""
+    filled, mask = observation_mask(observation)
+    pred_obs, jac = linearize(ssm.observation_fn, mean)
+    jac = jac * mask[:, None]
+    innovation = (filled - pred_obs) * mask
+    obs_cov = masked_observation_cov(ssm.observation_cov, mask)
+    chol_s = linalg.cholesky(jac @ cov @ jac.T + obs_cov)
+    gain = linalg.cho_solve(chol_s, jac @ cov).T  # K = P H^T S^{-1}
+    eye = jnp.eye(mean.shape[-1], dtype=cov.dtype)
+    a = eye - gain @ jac
+    new_mean = mean + gain @ innovation
+    new_cov = linalg.symmetrize(a @ cov @ a.T + gain @ obs_cov @ gain.T)
+    log_lik = linalg.mvn_log_prob(innovation, jnp.zeros_like(innovation), chol_s) - missing_log_norm(mask)
+    return new_mean, new_cov, log_lik, a
+
+
+class _StepOut(NamedTuple):
+    belief: GaussianBelief
+    pred_mean: jax.Array  # (D,)
+    pred_cov: jax.Array  # (D, D)
+    jacobian: jax.Array  # (D, D)
+    cross_cov: jax.Array  # (D, D)
+    log_lik: jax.Array  # ()
+
+
+def _ekf_step(ssm: GaussianSSM, belief: GaussianBelief, action, observation) -> _StepOut:
+    """One predict + update; the single step shared by the online and offline filters."""
+    pred_mean, pred_cov, jac = _predict(ssm, belief.mean, belief.cov, action)
+    mean, cov, log_lik, a = _update(ssm, pred_mean, pred_cov, observation)
+    cross = a @ jac @ belief.cov
+    return _StepOut(GaussianBelief(mean, cov), pred_mean, pred_cov, jac, cross, log_lik)
+
+
+def _common_dtype(ssm: GaussianSSM, *arrays):
+    return jnp.result_type(ssm.init_mean, ssm.init_cov, ssm.transition_cov, ssm.observation_cov, *arrays)
+
+
+def _check_step_shapes(ssm: GaussianSSM, belief: GaussianBelief | None, action, observation) -> None:
+    dim = ssm.state_dim
+    if belief is not None:
+        if tuple(np.shape(belief.mean)) != (dim,) or tuple(np.shape(belief.cov)) != (dim, dim):
+            raise ValueError(
+                f"belief must have mean ({dim},) and cov ({dim}, {dim}), got mean "
+                f"{tuple(np.shape(belief.mean))} and cov {tuple(np.shape(belief.cov))}"
+            )
+    if action is not None and len(np.shape(action)) != 1:
+        raise ValueError(f"action must have shape (A,), got {tuple(np.shape(action))}")
+    if tuple(np.shape(observation)) != (ssm.obs_dim,):
+        raise ValueError(f"observation must have shape ({ssm.obs_dim},), got {tuple(np.shape(observation))}")
+
+
+def ekf_init(ssm: GaussianSSM, observation: ArrayLike) -> GaussianBelief:
+    """Belief at ``t = 0``: the prior ``N(mu0, Sigma0)`` updated with ``o_0``.
+
+    Args:
+      ssm: the model.
+      observation: ``(O,)``, NaN entries unobserved.
+
+    Returns:
+      ``GaussianBelief(mean (D,), cov (D, D))``.
+    """
+    check_ssm(ssm)
+    _check_step_shapes(ssm, None, None, observation)
+    dtype = _common_dtype(ssm, observation)
+    mean, cov, _, _ = _update(
+        ssm, jnp.asarray(ssm.init_mean, dtype), jnp.asarray(ssm.init_cov, dtype), jnp.asarray(observation, dtype)
+    )
+    return GaussianBelief(mean, cov)
+
+
+def ekf_step(ssm: GaussianSSM, belief: GaussianBelief, action: ArrayLike, observation: ArrayLike) -> GaussianBelief:
+    """Advances a belief by one action and one observation (predict, then update).
+
+    Args:
+      ssm: the model.
+      belief: belief at ``t``.
+      action: ``(A,)``, the action ``a_t`` leading to ``s_{t+1}``.
+      observation: ``(O,)``, ``o_{t+1}``; NaN entries unobserved.
+
+    Returns:
+      the belief at ``t + 1``.
+
+    >>> import jax.numpy as jnp
+    >>> from embrl_jax import GaussianSSM, ekf_init, ekf_step
+    >>> ssm = GaussianSSM(lambda s, a: s + a, lambda s: s, jnp.eye(1), jnp.eye(1),
+    ...                   jnp.zeros(1), jnp.eye(1))
+    >>> b = ekf_step(ssm, ekf_init(ssm, jnp.ones(1)), jnp.ones(1), jnp.full(1, 2.0))
+    >>> round(float(b.mean[0]), 3)  # prior N(0, 1), o_0 = 1, a_0 = 1, o_1 = 2
+    1.8
+    """
+    _check_step_shapes(ssm, belief, action, observation)
+    dtype = _common_dtype(ssm, belief.mean, observation)
+    belief = GaussianBelief(jnp.asarray(belief.mean, dtype), jnp.asarray(belief.cov, dtype))
+    return _ekf_step(ssm, belief, jnp.asarray(action), jnp.asarray(observation, dtype)).belief
+
+
+def extended_kalman_filter(ssm: GaussianSSM, observations: ArrayLike, actions: ArrayLike) -> GaussianFilterResult:
+    """Runs the EKF over a trajectory (one ``lax.scan``).
+
+    Args:
+      ssm: the model.
+      observations: ``(T+1, O)``; NaN entries are unobserved.
+      actions: ``(T, A)``.
+
+    Returns:
+      ``GaussianFilterResult`` with filtered ``means (T+1, D)``, ``covs (T+1,
+      D, D)``, ``cross_covs (T, D, D) = Cov(s_{t+1}, s_t | o_{0:t+1})``,
+      ``log_likelihood ()`` and the predictions and Jacobians.
+
+    Raises:
+      ValueError: on inconsistent shapes or invalid covariances (at trace time).
+    """
+    check_trajectory(ssm, observations, actions)
+    dtype = _common_dtype(ssm, observations)
+    observations = jnp.asarray(observations, dtype)
+    actions = jnp.asarray(actions)
+    mean0, cov0, log_lik0, _ = _update(
+        ssm, jnp.asarray(ssm.init_mean, dtype), jnp.asarray(ssm.init_cov, dtype), observations[0]
+    )
+
+    def _step(belief, inputs):
+        """EKF predict + update for one time step."""
+        action, observation = inputs
+        out = _ekf_step(ssm, belief, action, observation)
+        return out.belief, out
+
+    _, outs = jax.lax.scan(_step, GaussianBelief(mean0, cov0), (actions, observations[1:]))
+    return GaussianFilterResult(
+        means=jnp.concatenate([mean0[None], outs.belief.mean]),
+        covs=jnp.concatenate([cov0[None], outs.belief.cov]),
+        cross_covs=outs.cross_cov,
+        log_likelihood=log_lik0 + jnp.sum(outs.log_lik),
+        predicted_means=outs.pred_mean,
+        predicted_covs=outs.pred_cov,
+        transition_jacobians=outs.jacobian,
+    )
+
+
+def rts_smoother(filtered: GaussianFilterResult) -> GaussianPosterior:
+    """The backward (RTS) pass over a filter result, reusing its Jacobians.
+
+    Args:
+      filtered: output of ``extended_kalman_filter``.
+
+    Returns:
+      ``GaussianPosterior`` with smoothed ``means (T+1, D)``, ``covs (T+1, D,
+      D)``, ``cross_covs (T, D, D) = Cov(s_{t+1}, s_t | o_{0:T})``.
+    """
+
+    def _step(carry, inputs):
+        """RTS backward step from t+1 to t."""
+        next_mean, next_cov = carry
+        mean, cov, pred_mean, pred_cov, jac = inputs
+        gain = linalg.cho_solve(linalg.cholesky(pred_cov), jac @ cov).T  # G = P F^T (P^-)^{-1}
+        smooth_mean = mean + gain @ (next_mean - pred_mean)
+        smooth_cov = linalg.symmetrize(cov + gain @ (next_cov - pred_cov) @ gain.T)
+        cross = next_cov @ gain.T
+        return (smooth_mean, smooth_cov), (smooth_mean, smooth_cov, cross)
+
+    last = (filtered.means[-1], filtered.covs[-1])
+    inputs = (
+        filtered.means[:-1],
+        filtered.covs[:-1],
+        filtered.predicted_means,
+        filtered.predicted_covs,
+        filtered.transition_jacobians,
+    )
+    _, (means, covs, cross) = jax.lax.scan(_step, last, inputs, reverse=True)
+    return GaussianPosterior(
+        means=jnp.concatenate([means, last[0][None]]),
+        covs=jnp.concatenate([covs, last[1][None]]),
+        cross_covs=cross,
+        log_likelihood=filtered.log_likelihood,
+    )
+
+
+def extended_kalman_smoother(ssm: GaussianSSM, observations: ArrayLike, actions: ArrayLike) -> GaussianPosterior:
+    """Extended Kalman (RTS) smoother: the EKF forward, one backward ``lax.scan``.
+
+    Args:
+      ssm: the model.
+      observations: ``(T+1, O)``; NaN entries are unobserved.
+      actions: ``(T, A)``.
+
+    Returns:
+      ``GaussianPosterior`` with ``means (T+1, D)``, ``covs (T+1, D, D)``,
+      ``cross_covs (T, D, D) = Cov(s_{t+1}, s_t | o_{0:T})`` and the filter's
+      ``log_likelihood ()``.
+
+    >>> import jax, jax.numpy as jnp
+    >>> from embrl_jax import GaussianSSM, extended_kalman_smoother
+    >>> ssm = GaussianSSM(lambda s, a: 0.9 * s + a, lambda s: s, 0.1 * jnp.eye(1),
+    ...                   jnp.eye(1), jnp.zeros(1), jnp.eye(1))
+    >>> post = jax.jit(lambda o, a: extended_kalman_smoother(ssm, o, a))(
+    ...     jnp.ones((11, 1)), jnp.zeros((10, 1)))
+    >>> post.means.shape, post.cross_covs.shape
+    ((11, 1), (10, 1, 1))
+    """
+    return rts_smoother(extended_kalman_filter(ssm, observations, actions))
+
+
+def sample_gaussian_posterior(key: jax.Array, posterior, num_samples: int) -> jax.Array:
+    """Draws trajectories from a Gaussian Markov-chain posterior.
+
+    ``q(s_{0:T}) = N(s_0; m_0, P_0) prod_t N(s_{t+1}; m_{t+1} + C_t P_t^{-1}
+    (s_t - m_t), P_{t+1} - C_t P_t^{-1} C_t^T)`` with ``C_t = Cov(s_{t+1},
+    s_t)``; the marginals of these samples are the posterior's.
+
+    Args:
+      key: PRNG key.
+      posterior: a ``GaussianPosterior`` or ``GaussianFilterResult``.
+      num_samples: ``M``.
+
+    Returns:
+      ``(M, T+1, D)`` samples.
+    """
+    means, covs, cross = posterior.means, posterior.covs, posterior.cross_covs
+    dim = means.shape[-1]
+    noise = jax.random.normal(key, (means.shape[0], num_samples, dim), means.dtype)
+    chol0 = linalg.cholesky(covs[0])
+    s0 = means[0][None] + noise[0] @ chol0.T
+
+    def _step(state, inputs):
+        """Draws s_{t+1} | s_t for all samples."""
+        mean, cov, next_mean, next_cov, c, eps = inputs
+        chol = linalg.cholesky(cov)
+        gain = linalg.cho_solve(chol, c.T).T  # C P^{-1}
+        cond_cov = next_cov - gain @ c.T
+        nxt = next_mean[None] + (state - mean[None]) @ gain.T + eps @ linalg.cholesky(cond_cov).T
+        return nxt, nxt
+
+    _, rest = jax.lax.scan(_step, s0, (means[:-1], covs[:-1], means[1:], covs[1:], cross, noise[1:]))
+    return jnp.swapaxes(jnp.concatenate([s0[None], rest]), 0, 1)

@@ -1,0 +1,246 @@
+"""Nonlinear Gaussian state-space models.
+
+The model (DESIGN.md conventions)::
+
+    s_0     ~ N(mu0, Sigma0)
+    s_{t+1} = f(s_t, a_t) + v_t,   v_t ~ N(0, Q)
+    o_t     = g(s_t) + w_t,        w_t ~ N(0, R)
+
+A trajectory of length T has ``observations (T+1, O)``, ``actions (T, A)``
+and ``states (T+1, D)``. A NaN entry of ``observations`` means "not
+observed"; a row of NaN is a time step with prediction only.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.typing import ArrayLike
+
+from embrl_jax import linalg
+
+TransitionFn = Callable[[jax.Array, jax.Array], jax.Array]
+ObservationFn = Callable[[jax.Array], jax.Array]
+
+
+class GaussianSSM(NamedTuple):
+    """A nonlinear state-space model with additive Gaussian noise.
+
+    Holds callables, so it travels into jitted code by closure, not as an
+    argument: ``jax.jit(lambda o, a: extended_kalman_smoother(ssm, o, a))``.
+    """
+
+    transition_fn: TransitionFn  # (D,), (A,) -> (D,)
+    observation_fn: ObservationFn  # (D,) -> (O,)
+    transition_cov: jax.Array  # (D, D) Q
+    observation_cov: jax.Array  # (O, O) R
+    init_mean: jax.Array  # (D,) mu0
+    init_cov: jax.Array  # (D, D) Sigma0
+
+    @property
+    def state_dim(self) -> int:
+        return int(np.shape(self.init_mean)[-1])
+
+    @property
+    def obs_dim(self) -> int:
+        return int(np.shape(self.observation_cov)[-1])
+
+
+def _shape(x) -> tuple[int, ...]:
+    return tuple(np.shape(x))
+
+
+def check_ssm(ssm: GaussianSSM, action_dim: int | None = None, check_observation: bool = True) -> None:
+    """Raises ``ValueError`` naming the argument when ``ssm`` is inconsistent.
+
+    Checks at trace time: ``init_mean`` is ``(D,)``; ``init_cov`` and
+    ``transition_cov`` are ``(D, D)`` PSD; ``observation_cov`` is square PSD;
+    ``transition_fn`` maps ``(D,), (A,)`` to ``(D,)`` and ``observation_fn``
+    maps ``(D,)`` to ``(O,)`` (by ``jax.eval_shape``, nothing is computed).
+
+    Args:
+      ssm: the model.
+      action_dim: ``A``; when given, the transition function is shape-checked.
+      check_observation: whether to check ``observation_fn``/``observation_cov``
+        (a particle filter with a custom observation density needs neither).
+    """
+    mean_shape = _shape(ssm.init_mean)
+    if len(mean_shape) != 1:
+        raise ValueError(f"init_mean must have shape (D,), got {mean_shape}")
+    dim = mean_shape[0]
+    linalg.check_covariance("init_cov", ssm.init_cov, dim)
+    linalg.check_covariance("transition_cov", ssm.transition_cov, dim)
+    dtype = jnp.result_type(ssm.init_mean)
+    state = jax.ShapeDtypeStruct((dim,), dtype)
+    if action_dim is not None:
+        action = jax.ShapeDtypeStruct((action_dim,), dtype)
+        try:
+            out = jax.eval_shape(ssm.transition_fn, state, action)
+        except (TypeError, ValueError, IndexError) as err:
+            raise ValueError(
+                f"transition_fn must map state ({dim},) and action ({action_dim},) to ({dim},), "
+                f"but calling it with those shapes failed: {err}"
+            ) from err
+        if _shape(out) != (dim,):
+            raise ValueError(
+                f"transition_fn must map state ({dim},) and action ({action_dim},) to ({dim},), "
+                f"got {_shape(out)}"
+            )
+    if check_observation:
+        linalg.check_covariance("observation_cov", ssm.observation_cov)
+        obs_dim = _shape(ssm.observation_cov)[0]
+        try:
+            out = jax.eval_shape(ssm.observation_fn, state)
+        except (TypeError, ValueError, IndexError) as err:
+            raise ValueError(
+                f"observation_fn must map state ({dim},) to ({obs_dim},), but calling it failed: {err}"
+            ) from err
+        if _shape(out) != (obs_dim,):
+            raise ValueError(
+                f"observation_fn must map state ({dim},) to ({obs_dim},) to match observation_cov "
+                f"{_shape(ssm.observation_cov)}, got {_shape(out)}"
+            )
+
+
+def check_trajectory(
+    ssm: GaussianSSM,
+    observations,
+    actions,
+    check_observation: bool = True,
+) -> None:
+    """Checks model and data shapes together; raises ``ValueError`` naming the problem.
+
+    Args:
+      ssm: the model.
+      observations: ``(T+1, O)`` (with ``check_observation=False`` any
+        ``(T+1, ...)``).
+      actions: ``(T, A)``.
+      check_observation: see ``check_ssm``.
+    """
+    obs_shape = _shape(observations)
+    act_shape = _shape(actions)
+    if len(act_shape) != 2:
+        raise ValueError(f"actions must have shape (T, A), got {act_shape}")
+    if len(obs_shape) < 1:
+        raise ValueError(f"observations must have shape (T+1, O), got {obs_shape}")
+    if obs_shape[0] != act_shape[0] + 1:
+        raise ValueError(
+            f"observations must have one more time step than actions: observations {obs_shape}, "
+            f"actions {act_shape} (expected observations ({act_shape[0] + 1}, O))"
+        )
+    check_ssm(ssm, action_dim=act_shape[1], check_observation=check_observation)
+    if check_observation:
+        obs_dim = ssm.obs_dim
+        if len(obs_shape) != 2 or obs_shape[1] != obs_dim:
+            raise ValueError(
+                f"observations must have shape (T+1, {obs_dim}) to match observation_cov "
+                f"{_shape(ssm.observation_cov)}, got {obs_shape}"
+            )
+
+
+class Trajectory(NamedTuple):
+    """A sampled trajectory in the DESIGN.md convention."""
+
+    states: jax.Array  # (T+1, D)
+    observations: jax.Array  # (T+1, O)
+
+
+def sample_trajectory(key: jax.Array, ssm: GaussianSSM, actions: ArrayLike) -> Trajectory:
+    """Samples states and observations from ``ssm`` under a fixed action sequence.
+
+    Args:
+      key: PRNG key.
+      ssm: the model.
+      actions: ``(T, A)``.
+
+    Returns:
+      ``Trajectory(states (T+1, D), observations (T+1, O))``.
+    """
+    actions = jnp.asarray(actions)
+    check_ssm(ssm, action_dim=actions.shape[-1])
+    key_init, key_trans, key_obs = jax.random.split(key, 3)
+    chol_q = linalg.cholesky(ssm.transition_cov)
+    chol_r = linalg.cholesky(ssm.observation_cov)
+    chol_0 = linalg.cholesky(ssm.init_cov)
+    dim = ssm.state_dim
+    s0 = ssm.init_mean + chol_0 @ jax.random.normal(key_init, (dim,), chol_0.dtype)
+
+    def _step(state, inputs):
+        """Draws s_{t+1} given s_t."""
+        action, noise = inputs
+        nxt = ssm.transition_fn(state, action) + chol_q @ noise
+        return nxt, nxt
+
+    noise = jax.random.normal(key_trans, (actions.shape[0], dim), chol_q.dtype)
+    _, rest = jax.lax.scan(_step, s0, (actions, noise))
+    states = jnp.concatenate([s0[None], rest], axis=0)
+    obs_noise = jax.random.normal(key_obs, (states.shape[0], ssm.obs_dim), chol_r.dtype)
+    observations = jax.vmap(ssm.observation_fn)(states) + obs_noise @ chol_r.T
+    return Trajectory(states, observations)
+
+
+def observation_mask(observation: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Splits an observation into its finite part and a mask of observed entries.
+
+    Args:
+      observation: ``(O,)``, NaN where not observed.
+
+    Returns:
+      ``(filled (O,), mask (O,))``: NaN replaced by 0, and 1.0 where observed.
+    """
+    observed = ~jnp.isnan(observation)
+    return jnp.where(observed, observation, 0.0), observed.astype(observation.dtype)
+
+
+def masked_observation_cov(cov: jax.Array, mask: jax.Array) -> jax.Array:
+    """``R`` restricted to observed entries, padded with an identity elsewhere.
+
+    Zeroing the rows and columns of unobserved entries and putting 1 on their
+    diagonal decouples them exactly: with the matching rows of the observation
+    Jacobian set to 0 and the innovation set to 0, they get zero Kalman gain and
+    contribute ``-log(2 pi) / 2`` each to a Gaussian log-density, which
+    ``missing_log_norm`` removes.
+    """
+    return cov * (mask[:, None] * mask[None, :]) + jnp.diag(1.0 - mask)
+
+
+def missing_log_norm(mask: jax.Array) -> jax.Array:
+    """The ``-log(2 pi) / 2`` per unobserved entry added by the padded ``R``."""
+    return -0.5 * jnp.log(2.0 * jnp.pi) * jnp.sum(1.0 - mask)
+
+
+def log_joint(ssm: GaussianSSM, states: ArrayLike, observations: ArrayLike, actions: ArrayLike) -> jax.Array:
+    """Complete-data log-likelihood ``log p(s_{0:T}, o_{0:T} | a_{0:T-1})``.
+
+    The negative of the paper's Eq. (4) up to its ``(2 pi)`` constants, which
+    are included here. Unobserved (NaN) observation entries are marginalized.
+
+    Args:
+      ssm: the model.
+      states: ``(T+1, D)``.
+      observations: ``(T+1, O)``.
+      actions: ``(T, A)``.
+
+    Returns:
+      ``()``.
+    """
+    states = jnp.asarray(states)
+    observations = jnp.asarray(observations)
+    actions = jnp.asarray(actions)
+    chol_0 = linalg.cholesky(ssm.init_cov)
+    chol_q = linalg.cholesky(ssm.transition_cov)
+    init = linalg.mvn_log_prob(states[0], ssm.init_mean, chol_0)
+    predicted = jax.vmap(ssm.transition_fn)(states[:-1], actions)
+    trans = jnp.sum(linalg.mvn_log_prob(states[1:], predicted, chol_q))
+
+    def _obs(state, observation):
+        filled, mask = observation_mask(observation)
+        cov = masked_observation_cov(ssm.observation_cov, mask)
+        pred = ssm.observation_fn(state) * mask
+        return linalg.mvn_log_prob(filled, pred, linalg.cholesky(cov)) - missing_log_norm(mask)
+
+    obs = jnp.sum(jax.vmap(_obs)(states, observations))
+    return init + trans + obs
