@@ -33,7 +33,8 @@ from jax.typing import ArrayLike
 
 from embrl_jax import linalg
 from embrl_jax.filters.kalman import linearize
-from embrl_jax.ssm import GaussianSSM, masked_observation_cov, missing_log_norm, observation_mask
+from embrl_jax.filters.particle import particle_moments
+from embrl_jax.ssm import GaussianSSM, log_joint, masked_observation_cov, missing_log_norm, observation_mask
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -76,7 +77,8 @@ def gaussian_expected_log_joint(
 
     def _trans(mean, cov, next_mean, next_cov, c, action):
         pred, jac = linearize(ssm.transition_fn, mean, action)
-        spread = next_cov + jac @ cov @ jac.T - jac @ c.T - c @ jac.T
+        jac_c = linalg.mm(jac, c.T)
+        spread = next_cov + linalg.mm(linalg.mm(jac, cov), jac.T) - jac_c - jac_c.T
         return _gaussian_expectation(next_mean - pred, spread, chol_q)
 
     trans = jax.vmap(_trans)(means[:-1], covs[:-1], means[1:], covs[1:], cross, actions)
@@ -86,7 +88,8 @@ def gaussian_expected_log_joint(
         pred, jac = linearize(ssm.observation_fn, mean)
         jac = jac * mask[:, None]
         chol_r = linalg.cholesky(masked_observation_cov(ssm.observation_cov, mask))
-        return _gaussian_expectation((filled - pred) * mask, jac @ cov @ jac.T, chol_r) - missing_log_norm(mask)
+        spread = linalg.mm(linalg.mm(jac, cov), jac.T)
+        return _gaussian_expectation((filled - pred) * mask, spread, chol_r) - missing_log_norm(mask)
 
     obs = jax.vmap(_obs)(means, covs, observations)
     return init + jnp.sum(trans) + jnp.sum(obs)
@@ -107,9 +110,153 @@ def gaussian_entropy(posterior) -> jax.Array:
     const = 0.5 * dim * (1.0 + _LOG_2PI)
     chol = linalg.cholesky(covs[:-1])
     whitened = linalg.solve_lower(chol, jnp.swapaxes(cross, -1, -2))  # L_t^{-1} C_t^T
-    cond = covs[1:] - jnp.swapaxes(whitened, -1, -2) @ whitened
+    cond = covs[1:] - linalg.mm(jnp.swapaxes(whitened, -1, -2), whitened)
     return (
         const * covs.shape[0]
         + 0.5 * linalg.log_det(covs[0])
         + 0.5 * jnp.sum(linalg.log_det(cond))
     )
+
+
+# ---------------------------------------------------------------------------
+# Particle posteriors (paper §VI-B)
+#
+# A particle posterior is a set of trajectories s^m_{0:T} (backward-simulated,
+# or ancestor-traced and optionally weighted). Q is a Monte Carlo average of
+# the complete-data log-likelihood over them; H is the plug-in Gaussian
+# entropy of their marginals,
+#
+#     H ~= 1/2 sum_t log((2 pi e)^D |Sigma_t|),
+#
+# with Sigma_t the (weighted) sample covariance of the particles at time t.
+# The plug-in H ignores the dependence between time steps, so it is not the
+# entropy of the joint posterior (it overestimates it); it is meant for the
+# relative comparisons of evidence gating (§V-B, §V-C). A collapsed sample
+# (M = 1, or all particles equal) has a singular Sigma_t: the robust Cholesky
+# floors its pivots, giving a very negative but finite entropy.
+
+
+def _check_trajectories(trajectories) -> jax.Array:
+    trajectories = jnp.asarray(trajectories)
+    if trajectories.ndim != 3:
+        raise ValueError(f"trajectories must have shape (M, T+1, D), got {trajectories.shape}")
+    return trajectories
+
+
+def _check_sample_log_weights(log_weights, num: int, name: str = "log_weights") -> jax.Array:
+    log_weights = jnp.asarray(log_weights)
+    if log_weights.shape != (num,):
+        raise ValueError(f"{name} must have shape ({num},) to match the samples, got {log_weights.shape}")
+    return log_weights
+
+
+def _log_prior_path(ssm: GaussianSSM, states, actions) -> jax.Array:
+    """``log p(s_0) + sum_t log p(s_{t+1} | s_t, a_t)`` for one trajectory ``(T+1, D)``."""
+    chol_0 = linalg.cholesky(ssm.init_cov)
+    chol_q = linalg.cholesky(ssm.transition_cov)
+    init = linalg.mvn_log_prob(states[0], ssm.init_mean, chol_0)
+    predicted = jax.vmap(ssm.transition_fn)(states[:-1], actions)
+    return init + jnp.sum(linalg.mvn_log_prob(states[1:], predicted, chol_q))
+
+
+def particle_expected_log_joint(
+    ssm: GaussianSSM,
+    trajectories: ArrayLike,
+    observations: ArrayLike,
+    actions: ArrayLike,
+    log_weights: ArrayLike | None = None,
+    observation_log_prob=None,
+) -> jax.Array:
+    """Monte Carlo ``Q``: ``sum_m w_m log p(s^m_{0:T}, o_{0:T} | a)`` (paper §VI-B).
+
+    With ``log_weights=None`` the weights are ``1/M`` (backward-simulated or
+    ancestor-traced trajectories, i.e. the mean of ``embrl_jax.ssm.log_joint``
+    over them); with ``log_weights`` the weighted average (e.g. all the
+    filter's ancestral paths with its terminal weights: ``ancestral_paths``).
+    Differentiable with respect to anything ``ssm`` closes over.
+
+    Args:
+      ssm: the model whose log joint is averaged.
+      trajectories: ``(M, T+1, D)``.
+      observations: ``(T+1, O)``, NaN entries unobserved (marginalized); with
+        ``observation_log_prob`` any ``(T+1, ...)``.
+      actions: ``(T, A)``.
+      log_weights: optional ``(M,)`` log-weights, normalized or not.
+      observation_log_prob: optional ``(state (D,), observation) -> ()``
+        replacing the Gaussian observation density (as in the particle
+        filter; a time step whose observation is all NaN contributes 0).
+
+    Returns:
+      ``()``.
+    """
+    trajectories = _check_trajectories(trajectories)
+    actions = jnp.asarray(actions)
+    if observation_log_prob is None:
+        observations = jnp.asarray(observations, trajectories.dtype)
+        values = jax.vmap(log_joint, in_axes=(None, 0, None, None))(ssm, trajectories, observations, actions)
+    else:
+        observations = jnp.asarray(observations)
+
+        def _one(states):
+            def _obs(state, observation):
+                value = jnp.asarray(observation_log_prob(state, observation), states.dtype)
+                if jnp.issubdtype(observation.dtype, jnp.floating):
+                    value = jnp.where(jnp.all(jnp.isnan(observation)), jnp.zeros_like(value), value)
+                return value
+
+            return _log_prior_path(ssm, states, actions) + jnp.sum(jax.vmap(_obs)(states, observations))
+
+        values = jax.vmap(_one)(trajectories)
+    if log_weights is None:
+        return jnp.mean(values)
+    log_weights = _check_sample_log_weights(log_weights, trajectories.shape[0])
+    weights = jax.nn.softmax(jnp.where(jnp.isnan(log_weights), -jnp.inf, log_weights))
+    # Zero-weight samples are excluded even if their log joint is not finite.
+    return jnp.sum(jnp.where(weights > 0, weights * values, 0.0))
+
+
+def _plug_in_entropy(covs) -> jax.Array:
+    """``1/2 sum_t log((2 pi e)^D |Sigma_t|)`` for ``covs (T+1, D, D)``."""
+    dim = covs.shape[-1]
+    return 0.5 * jnp.sum(dim * (1.0 + _LOG_2PI) + linalg.log_det(covs))
+
+
+def particle_entropy(trajectories: ArrayLike) -> jax.Array:
+    """Plug-in Gaussian entropy of smoothed trajectories (paper §VI-B).
+
+    ``H = 1/2 sum_t log((2 pi e)^D |Sigma_t|)`` with ``Sigma_t = 1/M sum_m
+    (s^m_t - mu_t)(s^m_t - mu_t)^T`` and ``mu_t = 1/M sum_m s^m_t``.
+
+    Args:
+      trajectories: ``(M, T+1, D)``.
+
+    Returns:
+      ``()``; very negative but finite for a collapsed sample (module comment).
+    """
+    trajectories = _check_trajectories(trajectories)
+    centered = trajectories - jnp.mean(trajectories, axis=0, keepdims=True)
+    covs = jnp.einsum("mtd,mte->tde", centered, centered) / trajectories.shape[0]
+    return _plug_in_entropy(linalg.symmetrize(covs))
+
+
+def weighted_particle_entropy(particles: ArrayLike, log_weights: ArrayLike) -> jax.Array:
+    """Plug-in Gaussian entropy of weighted (filtered) particles (paper §VI-B).
+
+    ``H = 1/2 sum_t log((2 pi e)^D |Sigma_t|)`` with ``mu_t = sum_i w^i_t
+    s^i_t`` and ``Sigma_t = sum_i w^i_t (s^i_t - mu_t)(s^i_t - mu_t)^T``.
+
+    Args:
+      particles: ``(T+1, N, D)``.
+      log_weights: ``(T+1, N)``, normalized or not (per time step).
+
+    Returns:
+      ``()``.
+    """
+    particles = jnp.asarray(particles)
+    if particles.ndim != 3:
+        raise ValueError(f"particles must have shape (T+1, N, D), got {particles.shape}")
+    log_weights = jnp.asarray(log_weights)
+    if log_weights.shape != particles.shape[:2]:
+        raise ValueError(f"log_weights must have shape {particles.shape[:2]} to match particles, got {log_weights.shape}")
+    _, covs = particle_moments(particles, log_weights)
+    return _plug_in_entropy(covs)

@@ -41,6 +41,29 @@ def _floor_eps(dtype) -> float:
     return float(10.0 * jnp.finfo(dtype).eps)
 
 
+def mm(a: ArrayLike, b: ArrayLike) -> jax.Array:
+    """Matrix product ``A @ B`` over the trailing two axes.
+
+    For small operands it is written as a broadcast multiply and a sum, which
+    XLA fuses with the surrounding element-wise work; a batched ``dot`` on
+    4x4 matrices costs more in dispatch than in arithmetic on CPU.
+    """
+    a = jnp.asarray(a)
+    b = jnp.asarray(b)
+    if max(a.shape[-2:] + b.shape[-1:]) <= SMALL_DIM and a.ndim == b.ndim:
+        return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+    return a @ b
+
+
+def mv(a: ArrayLike, x: ArrayLike) -> jax.Array:
+    """Matrix-vector product ``A @ x`` (``(..., M, N)``, ``(..., N)``), fused for small sizes."""
+    a = jnp.asarray(a)
+    x = jnp.asarray(x)
+    if max(a.shape[-2:]) <= SMALL_DIM and a.ndim == x.ndim + 1:
+        return jnp.sum(a * x[..., None, :], axis=-1)
+    return a @ x
+
+
 def symmetrize(a: ArrayLike) -> jax.Array:
     """Returns ``(A + A^T) / 2`` over the trailing two axes."""
     a = jnp.asarray(a)

@@ -73,3 +73,12 @@ def test_check_covariance_messages():
     linalg.check_covariance("Q", np.eye(2), 2)
     # Traced values: only the shape can be checked, and it is.
     jax.jit(lambda q: linalg.check_covariance("Q", q, 2) or q).trace(jnp.eye(2))
+
+
+@pytest.mark.parametrize("shape_a, shape_b", [((5, 2, 4), (5, 4, 3)), ((4, 4), (4, 4)), ((3, 9), (9, 2))])
+def test_mm_and_mv_match_matmul(x64, shape_a, shape_b):
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(size=shape_a), rng.normal(size=shape_b)
+    np.testing.assert_allclose(linalg.mm(a, b), a @ b, rtol=1e-12, atol=1e-12)
+    x = rng.normal(size=shape_a[:-2] + shape_a[-1:])
+    np.testing.assert_allclose(linalg.mv(a, x), (a @ x[..., None])[..., 0], rtol=1e-12, atol=1e-12)

@@ -91,7 +91,7 @@ def linearize(fn, *args):
 def _predict(ssm: GaussianSSM, mean, cov, action):
     """Prediction step: returns ``(m^-, P^-, F)``."""
     pred_mean, jac = linearize(ssm.transition_fn, mean, action)
-    pred_cov = linalg.symmetrize(jac @ cov @ jac.T + ssm.transition_cov)
+    pred_cov = linalg.symmetrize(linalg.mm(linalg.mm(jac, cov), jac.T) + ssm.transition_cov)
     return pred_mean, pred_cov, jac
 
 
@@ -102,12 +102,13 @@ def _update(ssm: GaussianSSM, mean, cov, observation):
     jac = jac * mask[:, None]
     innovation = (filled - pred_obs) * mask
     obs_cov = masked_observation_cov(ssm.observation_cov, mask)
-    chol_s = linalg.cholesky(jac @ cov @ jac.T + obs_cov)
-    gain = linalg.cho_solve(chol_s, jac @ cov).T  # K = P H^T S^{-1}
+    jac_cov = linalg.mm(jac, cov)
+    chol_s = linalg.cholesky(linalg.mm(jac_cov, jac.T) + obs_cov)
+    gain = linalg.cho_solve(chol_s, jac_cov).T  # K = P H^T S^{-1}
     eye = jnp.eye(mean.shape[-1], dtype=cov.dtype)
-    a = eye - gain @ jac
-    new_mean = mean + gain @ innovation
-    new_cov = linalg.symmetrize(a @ cov @ a.T + gain @ obs_cov @ gain.T)
+    a = eye - linalg.mm(gain, jac)
+    new_mean = mean + linalg.mv(gain, innovation)
+    new_cov = linalg.symmetrize(linalg.mm(linalg.mm(a, cov), a.T) + linalg.mm(linalg.mm(gain, obs_cov), gain.T))
     log_lik = linalg.mvn_log_prob(innovation, jnp.zeros_like(innovation), chol_s) - missing_log_norm(mask)
     return new_mean, new_cov, log_lik, a
 
@@ -125,7 +126,7 @@ def _ekf_step(ssm: GaussianSSM, belief: GaussianBelief, action, observation) -> 
     """One predict + update; the single step shared by the online and offline filters."""
     pred_mean, pred_cov, jac = _predict(ssm, belief.mean, belief.cov, action)
     mean, cov, log_lik, a = _update(ssm, pred_mean, pred_cov, observation)
-    cross = a @ jac @ belief.cov
+    cross = linalg.mm(linalg.mm(a, jac), belief.cov)
     return _StepOut(GaussianBelief(mean, cov), pred_mean, pred_cov, jac, cross, log_lik)
 
 
@@ -249,10 +250,10 @@ def rts_smoother(filtered: GaussianFilterResult) -> GaussianPosterior:
         """RTS backward step from t+1 to t."""
         next_mean, next_cov = carry
         mean, cov, pred_mean, pred_cov, jac = inputs
-        gain = linalg.cho_solve(linalg.cholesky(pred_cov), jac @ cov).T  # G = P F^T (P^-)^{-1}
-        smooth_mean = mean + gain @ (next_mean - pred_mean)
-        smooth_cov = linalg.symmetrize(cov + gain @ (next_cov - pred_cov) @ gain.T)
-        cross = next_cov @ gain.T
+        gain = linalg.cho_solve(linalg.cholesky(pred_cov), linalg.mm(jac, cov)).T  # G = P F^T (P^-)^{-1}
+        smooth_mean = mean + linalg.mv(gain, next_mean - pred_mean)
+        smooth_cov = linalg.symmetrize(cov + linalg.mm(linalg.mm(gain, next_cov - pred_cov), gain.T))
+        cross = linalg.mm(next_cov, gain.T)
         return (smooth_mean, smooth_cov), (smooth_mean, smooth_cov, cross)
 
     last = (filtered.means[-1], filtered.covs[-1])
