@@ -1,0 +1,254 @@
+"""The task protocol (a POMDP with a known Gaussian structure) and policy rollouts.
+
+A task is the true environment an EMBRL learner interacts with. It is an
+immutable object (its constants are the fields of a frozen dataclass, so it is
+hashable and static under ``jax.jit``) with two faces:
+
+* the **simulator**, used to collect data: ``init(key) -> s_0``,
+  ``transition(key, s, a) -> s'``, ``observe(key, s) -> o``,
+  ``reward(s, a, s') -> ()`` and ``terminal(s) -> bool``;
+* the **parts a learner may know**: ``observation_fn``, ``observation_cov``,
+  ``init_mean``, ``init_cov``, ``reward_known``, ``observation_log_prob`` and
+  ``true_ssm()``, the exact ``GaussianSSM`` of the simulator (used by TSR, by
+  tests and for reference filtering).
+
+In the DESIGN.md convention ``s_{t+1} = f(s_t, clip(a_t)) + v``, ``v ~ N(0,
+Q)``; ``o_t = g(s_t) + w``, ``w ~ N(0, R)``; ``s_0 ~ N(mu0, Sigma0)``, and
+``true_ssm().transition_fn`` is ``f(s, clip(a))`` exactly, so filtering with
+``true_ssm()`` is filtering with the true model. A trajectory of length ``T``
+has ``states (T+1, D)``, ``observations (T+1, *obs_shape)``, ``actions (T,
+A)`` and ``rewards (T,)`` with ``r_t = r(s_t, a_t, s_{t+1})``.
+
+The built-in tasks live in the top-level ``envs`` package
+(``envs.make("pendulum")``); any object with these attributes works with
+``rollout`` and the rest of the library.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple, Protocol, runtime_checkable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from embrl_jax.ssm import GaussianSSM
+
+PolicyFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+"""``policy_fn(key, x, t) -> action (A,)``: ``x`` is the observation ``o_t``
+(or the true state ``s_t`` with ``state_feedback=True``), ``t`` an int32 scalar."""
+
+
+@runtime_checkable
+class POMDP(Protocol):
+    """A partially observable task with additive Gaussian transition noise.
+
+    Shapes: ``D = state_dim``, ``A = action_dim``; one observation has shape
+    ``obs_shape`` (``(O,)`` with ``O = obs_dim`` for Gaussian observation
+    models; any array when ``observation_log_prob`` is given).
+    """
+
+    state_dim: int
+    obs_dim: int
+    action_dim: int
+    horizon: int
+    # (A,) bounds; the transition clips actions to them.
+    action_low: np.ndarray
+    action_high: np.ndarray
+    # Whether the learner may use ``reward``; False where it must learn a reward model.
+    reward_known: bool
+    # The shape of one observation, ``(obs_dim,)`` unless the task says otherwise.
+    obs_shape: tuple[int, ...]
+    # (D,), (D, D), (O, O): the known initial distribution and observation noise.
+    init_mean: jax.Array
+    init_cov: jax.Array
+    observation_cov: jax.Array
+    # None for a Gaussian observation model, else ``(state (D,), observation) -> ()``,
+    # the density a particle filter must use instead of ``observation_fn``/``observation_cov``.
+    observation_log_prob: Callable[[jax.Array, jax.Array], jax.Array] | None
+
+    def init(self, key: jax.Array) -> jax.Array:
+        """Samples ``s_0 ~ N(init_mean, init_cov)``; ``(D,)``."""
+        ...
+
+    def transition(self, key: jax.Array, state: jax.Array, action: jax.Array) -> jax.Array:
+        """Samples ``s' = f(s, clip(a)) + v``; ``(D,), (A,) -> (D,)``."""
+        ...
+
+    def observe(self, key: jax.Array, state: jax.Array) -> jax.Array:
+        """Samples an observation of ``state``; ``(D,) -> obs_shape``."""
+        ...
+
+    def reward(self, state: jax.Array, action: jax.Array, next_state: jax.Array) -> jax.Array:
+        """``r(s, a, s')``; ``()``."""
+        ...
+
+    def terminal(self, state: jax.Array) -> jax.Array:
+        """Whether ``state`` ends an episode (``()`` bool); rollouts run the full horizon regardless."""
+        ...
+
+    def observation_fn(self, state: jax.Array) -> jax.Array:
+        """The noise-free observation ``g(s)``; ``(D,) -> (O,)``."""
+        ...
+
+    def true_ssm(self) -> GaussianSSM:
+        """The exact ``GaussianSSM`` of the simulator."""
+        ...
+
+
+_REQUIRED = (
+    "state_dim",
+    "obs_dim",
+    "action_dim",
+    "horizon",
+    "action_low",
+    "action_high",
+    "reward_known",
+    "init",
+    "transition",
+    "observe",
+    "reward",
+    "terminal",
+    "observation_fn",
+    "true_ssm",
+)
+
+
+class TaskTrajectory(NamedTuple):
+    """One rollout of a policy on a task, in the DESIGN.md convention."""
+
+    states: jax.Array  # (T+1, D) true states (simulation only)
+    observations: jax.Array  # (T+1, *obs_shape)
+    actions: jax.Array  # (T, A) actions as applied (clipped to the bounds)
+    rewards: jax.Array  # (T,) r(s_t, a_t, s_{t+1})
+
+
+class _RolloutCarry(NamedTuple):
+    """Carry of ``rollout``'s scan."""
+
+    state: jax.Array  # (D,) s_t
+    observation: jax.Array  # obs_shape, o_t
+
+
+def obs_shape(env: POMDP) -> tuple[int, ...]:
+    """The shape of one observation of ``env``: ``env.obs_shape``, else ``(obs_dim,)``."""
+    return tuple(getattr(env, "obs_shape", (env.obs_dim,)))
+
+
+def check_task(env: POMDP) -> None:
+    """Raises ``ValueError`` naming the problem when ``env`` does not implement ``POMDP``.
+
+    Checks that the attributes exist, that the action bounds have shape
+    ``(A,)`` with ``low <= high``, and, by ``jax.eval_shape`` (nothing is
+    computed), that ``init``, ``transition``, ``observe`` and ``reward`` return
+    the declared shapes.
+
+    Args:
+      env: the task.
+    """
+    missing = [name for name in _REQUIRED if not hasattr(env, name)]
+    if missing:
+        raise ValueError(f"{type(env).__name__} does not implement the POMDP protocol: missing {missing}")
+    dim, act_dim = int(env.state_dim), int(env.action_dim)
+    for name in ("action_low", "action_high"):
+        shape = tuple(np.shape(getattr(env, name)))
+        if shape != (act_dim,):
+            raise ValueError(f"{name} must have shape (action_dim,) = ({act_dim},), got {shape}")
+    if np.any(np.asarray(env.action_low) > np.asarray(env.action_high)):
+        raise ValueError("action_low must be <= action_high elementwise")
+    if int(env.horizon) < 1:
+        raise ValueError(f"horizon must be >= 1, got {env.horizon}")
+    key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
+    dtype = jnp.result_type(float)
+    state = jax.ShapeDtypeStruct((dim,), dtype)
+    action = jax.ShapeDtypeStruct((act_dim,), dtype)
+    checks = (
+        ("init(key)", jax.eval_shape(env.init, key), (dim,)),
+        ("transition(key, s, a)", jax.eval_shape(env.transition, key, state, action), (dim,)),
+        ("observe(key, s)", jax.eval_shape(env.observe, key, state), obs_shape(env)),
+        ("reward(s, a, s')", jax.eval_shape(env.reward, state, action, state), ()),
+    )
+    for what, out, want in checks:
+        if tuple(out.shape) != want:
+            raise ValueError(f"{type(env).__name__}.{what} must return shape {want}, got {tuple(out.shape)}")
+
+
+def rollout(
+    key: jax.Array,
+    env: POMDP,
+    policy_fn: PolicyFn,
+    *,
+    horizon: int | None = None,
+    state_feedback: bool = False,
+) -> TaskTrajectory:
+    """Rolls out ``policy_fn`` on ``env`` for the full horizon (one ``lax.scan``).
+
+    At each step ``t = 0..T-1``: ``a_t = clip(policy_fn(key_t, o_t, t))``,
+    ``s_{t+1} = env.transition(., s_t, a_t)``, ``o_{t+1} = env.observe(.,
+    s_{t+1})``, ``r_t = env.reward(s_t, a_t, s_{t+1})``. ``terminal`` is not
+    consulted: every trajectory has exactly ``T`` steps. The function is pure
+    and jittable; ``jax.vmap`` it over keys for a batch (``env`` and
+    ``policy_fn`` travel by closure).
+
+    Args:
+      key: PRNG key.
+      env: the task.
+      policy_fn: ``policy_fn(key, x, t) -> (A,)``, ``x`` the current
+        observation (or true state, see ``state_feedback``) and ``t`` the time
+        index as an int32 scalar. A policy on a filter belief runs the filter
+        itself (see ``embrl_jax.rollout``); this one is memoryless.
+      horizon: ``T``; defaults to ``env.horizon``.
+      state_feedback: give ``policy_fn`` the true state ``s_t`` instead of the
+        observation (oracle controllers, reference returns, tests).
+
+    Returns:
+      ``TaskTrajectory(states (T+1, D), observations (T+1, *obs_shape),
+      actions (T, A), rewards (T,))``; actions are recorded as applied
+      (clipped).
+
+    Raises:
+      ValueError: when ``env`` does not implement the protocol or
+        ``policy_fn`` returns an action of the wrong shape (at trace time).
+
+    >>> import jax, envs
+    >>> from embrl_jax.task import rollout
+    >>> env = envs.make("pendulum", horizon=5)
+    >>> traj = rollout(jax.random.PRNGKey(0), env, lambda k, o, t: -o[:1])
+    >>> traj.states.shape, traj.actions.shape, traj.rewards.shape
+    ((6, 2), (5, 1), (5,))
+    """
+    check_task(env)
+    horizon = int(env.horizon if horizon is None else horizon)
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    act_dim = int(env.action_dim)
+    low = jnp.asarray(env.action_low)
+    high = jnp.asarray(env.action_high)
+    key_init, key_obs, key_steps = jax.random.split(key, 3)
+    state0 = env.init(key_init)
+    obs0 = env.observe(key_obs, state0)
+
+    def _step(carry: _RolloutCarry, inputs):
+        """Acts on o_t (or s_t), then samples s_{t+1}, o_{t+1} and r_t."""
+        key_t, t = inputs
+        key_policy, key_trans, key_observe = jax.random.split(key_t, 3)
+        x = carry.state if state_feedback else carry.observation
+        action = jnp.asarray(policy_fn(key_policy, x, t))
+        if action.shape != (act_dim,):
+            raise ValueError(
+                f"policy_fn must return an action of shape (action_dim,) = ({act_dim},), got {action.shape}"
+            )
+        action = jnp.clip(action, low, high).astype(carry.state.dtype)
+        nxt = env.transition(key_trans, carry.state, action)
+        obs = env.observe(key_observe, nxt)
+        reward = env.reward(carry.state, action, nxt)
+        return _RolloutCarry(nxt, obs), (nxt, obs, action, reward)
+
+    steps = (jax.random.split(key_steps, horizon), jnp.arange(horizon, dtype=jnp.int32))
+    _, (states, observations, actions, rewards) = jax.lax.scan(_step, _RolloutCarry(state0, obs0), steps)
+    return TaskTrajectory(
+        states=jnp.concatenate([state0[None], states]),
+        observations=jnp.concatenate([obs0[None], observations]),
+        actions=actions,
+        rewards=rewards,
+    )
