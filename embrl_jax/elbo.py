@@ -21,6 +21,11 @@ posterior means (exact for linear models)::
 The initial-state and observation terms are kept (not only the transition
 term): they differ between a filtered and a smoothed posterior, which the
 evidence-gated smoothing of §V-C compares.
+
+Particle posteriors (§VI-B): ``particle_expected_log_joint`` (Monte Carlo
+``Q`` over trajectories), ``particle_entropy`` and
+``weighted_particle_entropy`` (plug-in Gaussian entropies); see the section
+comment above them.
 """
 
 from __future__ import annotations
@@ -193,7 +198,8 @@ def particle_expected_log_joint(
     actions = jnp.asarray(actions)
     if observation_log_prob is None:
         observations = jnp.asarray(observations, trajectories.dtype)
-        values = jax.vmap(log_joint, in_axes=(None, 0, None, None))(ssm, trajectories, observations, actions)
+        # The model travels by closure: its callables are not vmap arguments.
+        values = jax.vmap(lambda states: log_joint(ssm, states, observations, actions))(trajectories)
     else:
         observations = jnp.asarray(observations)
 

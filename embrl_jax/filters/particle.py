@@ -1,0 +1,739 @@
+"""Bootstrap particle filter, backward-simulation smoother and ancestor tracing.
+
+Model (DESIGN.md): ``s_{t+1} = f(s_t, a_t) + v``, ``v ~ N(0, Q)``;
+``o_t ~ p(o_t | s_t)`` (by default ``N(g(s_t), R)``); ``s_0 ~ N(mu0, Sigma0)``.
+
+Filter (the bootstrap proposal is the transition), with ``N`` particles and
+normalized log-weights ``log w_t`` (``logsumexp = 0``)::
+
+    t = 0     s_0^i ~ N(mu0, Sigma0),    log W_0^i = -log N + log p(o_0 | s_0^i)
+    t -> t+1  if ESS_t < ess_threshold * N (always for ess_threshold = 1):
+                  a^i ~ w_t (resampling scheme),  log v^i = -log N
+              else
+                  a^i = i,                        log v^i = log w_t^i
+              s_{t+1}^i = f(s_t^{a^i}, a_t) + Q^{1/2} eps^i
+              log W_{t+1}^i = log v^i + log p(o_{t+1} | s_{t+1}^i)
+    log p^(o_t | o_{0:t-1}) = logsumexp_i log W_t^i,   log w_t = log W_t - logsumexp(log W_t)
+    log p^(o_{0:T}) = sum_t log p^(o_t | o_{0:t-1})
+
+``ESS = 1 / sum_i w_i^2``. ``exp(log p^)`` is an unbiased estimate of
+``p(o_{0:T} | a)`` with each resampling scheme and with adaptive resampling
+(because ``log v`` carries the unresampled weights forward); ``log p^`` itself
+is biased low by about half its variance (Jensen). All weights stay in log
+space with the maximum subtracted, so no weight underflows for being small.
+
+Observations: with the Gaussian density, NaN entries are not observed and the
+density of the observed sub-vector is used (``ssm.observation_mask``); a row
+of NaN adds nothing (prediction only). A custom ``observation_log_prob(state,
+observation) -> ()`` replaces the Gaussian one; an observation may then be any
+array (only the leading axis ``T+1`` is fixed) and a step whose observation is
+all NaN skips the update.
+
+Degenerate weights (documented behaviour, never NaN):
+
+* a NaN log-density counts as ``-inf``: that particle gets weight zero and is
+  never resampled;
+* if some particles have log-density ``+inf``, they share the weight equally
+  and the step's log-likelihood increment is ``+inf``;
+* if no particle has a finite log-weight (every density zero, e.g. a gated
+  custom density rejecting an outlier), the update is skipped: the weights
+  stay those before it (uniform after a resampling) and the increment is
+  ``-inf`` -- the particles' estimate of ``p(o_t | o_{0:t-1})`` is zero. The
+  total ``log_likelihood`` is then ``-inf`` (also if another step was ``+inf``);
+* ``N = 1`` is a single importance-weighted path: log-weights are 0, ancestors
+  0, the log-likelihood is ``sum_t log p(o_t | s_t)`` along that path.
+
+An observation far in the tail but of finite log-density (an outlier under a
+Gaussian) is not degenerate: the max-subtracted weights stay well defined and
+the increment is the (very negative) log-sum.
+
+Smoothing: ``backward_simulation_smoother`` draws ``s_T ~ w_T`` and then, for
+``t = T-1..0``, ``s_t = s_t^j`` with ``j ~ w_t^j N(s_{t+1}; f(s_t^j, a_t), Q)``
+(the exact backward kernel, ``O(N M)`` per step); ``trace_ancestors`` follows
+the genealogy of ``M`` terminal particles drawn by weight.
+
+Batching: particles are vectorized inside; batch trajectories with
+``jax.vmap`` (keys, observations and actions along a leading ``B`` axis).
+
+Keys: ``bootstrap_particle_filter(key, ...)`` splits ``key_init, key_steps =
+jax.random.split(key)`` and uses ``jax.random.split(key_steps, T)[t]`` for the
+step ``t -> t+1``; ``pf_init(key_init, ...)`` followed by ``pf_step`` with
+those step keys runs the same code (one internal step function) and gives the
+same particles.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.typing import ArrayLike
+
+from embrl_jax import linalg
+from embrl_jax.filters import resampling as resampling_lib
+from embrl_jax.ssm import (
+    GaussianSSM,
+    check_ssm,
+    check_trajectory,
+    masked_observation_cov,
+    missing_log_norm,
+    observation_mask,
+)
+
+ObservationLogProb = Callable[[jax.Array, Any], jax.Array]
+"""``(state (D,), observation) -> ()`` log-density of one observation."""
+
+BACKWARD_METHODS = ("exact", "mcmc")
+"""Backward kernels of ``backward_simulation_smoother``."""
+
+
+class ParticleBelief(NamedTuple):
+    """Weighted particles at one time step, ``p(s_t | o_{0:t}) ~ sum_i w_i delta(s - s^i)``."""
+
+    particles: jax.Array  # (N, D)
+    log_weights: jax.Array  # (N,) normalized: logsumexp = 0
+
+
+class ParticleFilterResult(NamedTuple):
+    """Output of ``bootstrap_particle_filter``.
+
+    The first four fields are the public contract; the others are
+    diagnostics.
+    """
+
+    particles: jax.Array  # (T+1, N, D) s_t^i; particles[t] with log_weights[t] targets p(s_t | o_{0:t})
+    log_weights: jax.Array  # (T+1, N) normalized log w_t^i
+    ancestors: jax.Array  # (T, N) int32; particles[t+1, i] descends from particles[t, ancestors[t, i]]
+    log_likelihood: jax.Array  # () log p^(o_{0:T} | a)
+    log_likelihood_increments: jax.Array  # (T+1,) log p^(o_t | o_{0:t-1})
+    ess: jax.Array  # (T+1,) effective sample size of log_weights[t]
+    resampled: jax.Array  # (T,) bool, whether the step t -> t+1 resampled
+
+
+# ---------------------------------------------------------------------------
+# Argument checks (trace time; they raise ValueError naming the argument)
+
+
+def _check_positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    return int(value)
+
+
+def _check_threshold(ess_threshold) -> float:
+    try:
+        value = float(ess_threshold)
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        raise ValueError(
+            f"ess_threshold must be a Python float in [0, 1] (it is static), got {ess_threshold!r}"
+        ) from None
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"ess_threshold must be in [0, 1], got {ess_threshold!r}")
+    return value
+
+
+def _check_log_prob_arg(observation_log_prob) -> None:
+    if observation_log_prob is not None and not callable(observation_log_prob):
+        raise ValueError(f"observation_log_prob must be callable or None, got {observation_log_prob!r}")
+
+
+def _check_filter_options(resampling, ess_threshold, observation_log_prob) -> float:
+    resampling_lib.check_scheme("resampling", resampling)
+    _check_log_prob_arg(observation_log_prob)
+    return _check_threshold(ess_threshold)
+
+
+def _check_log_prob_output(observation_log_prob, dim: int, dtype, observation) -> None:
+    state = jax.ShapeDtypeStruct((dim,), dtype)
+    out = jax.eval_shape(observation_log_prob, state, observation)
+    if tuple(np.shape(out)) != ():
+        raise ValueError(
+            f"observation_log_prob must return a scalar log-density for one state and one observation, "
+            f"got shape {tuple(np.shape(out))}"
+        )
+
+
+def _filter_dtype(ssm: GaussianSSM, observations, custom: bool):
+    arrays = [ssm.init_mean, ssm.init_cov, ssm.transition_cov]
+    if not custom:
+        # The model's and the data's precision together, as in the Kalman filter.
+        arrays += [ssm.observation_cov, observations]
+    dtype = jnp.result_type(*arrays)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    return dtype
+
+
+def _cast(ssm: GaussianSSM, dtype, custom: bool) -> GaussianSSM:
+    cast = {
+        "init_mean": jnp.asarray(ssm.init_mean, dtype),
+        "init_cov": jnp.asarray(ssm.init_cov, dtype),
+        "transition_cov": jnp.asarray(ssm.transition_cov, dtype),
+    }
+    if not custom:
+        cast["observation_cov"] = jnp.asarray(ssm.observation_cov, dtype)
+    return ssm._replace(**cast)
+
+
+# ---------------------------------------------------------------------------
+# The filter's building blocks
+
+
+def _observation_log_likelihoods(ssm: GaussianSSM, particles, observation, observation_log_prob) -> jax.Array:
+    """``log p(o | s^i)`` for every particle, ``(N,)``; 0 where nothing is observed."""
+    if observation_log_prob is None:
+        filled, mask = observation_mask(observation)
+        chol = linalg.cholesky(masked_observation_cov(ssm.observation_cov, mask))
+
+        def _one(state):
+            return linalg.mvn_log_prob(filled, ssm.observation_fn(state) * mask, chol)
+
+        # With every entry missing this is exactly 0 for every particle.
+        return jax.vmap(_one)(particles) - missing_log_norm(mask)
+    log_probs = jax.vmap(observation_log_prob, in_axes=(0, None))(particles, observation)
+    log_probs = jnp.asarray(log_probs, particles.dtype)
+    observation = jnp.asarray(observation)
+    if jnp.issubdtype(observation.dtype, jnp.floating):
+        log_probs = jnp.where(jnp.all(jnp.isnan(observation)), jnp.zeros_like(log_probs), log_probs)
+    return log_probs
+
+
+def _reweight(prior_log_weights, log_likelihoods) -> tuple[jax.Array, jax.Array]:
+    """Multiplies normalized weights by likelihoods; returns ``(normalized log w, log-likelihood increment)``.
+
+    Implements the degenerate-case rules of the module docstring.
+    """
+    log_w = resampling_lib.sanitize_log_weights(prior_log_weights + log_likelihoods)
+    infinite = log_w == jnp.inf
+    any_infinite = jnp.any(infinite)
+    log_w = jnp.where(any_infinite, jnp.where(infinite, 0.0, -jnp.inf), log_w)
+    top = jnp.max(log_w)
+    any_finite = jnp.isfinite(top)
+    # Nothing survived the update: keep the weights from before it.
+    log_w = jnp.where(any_finite, log_w, prior_log_weights)
+    normalized, log_sum = resampling_lib.normalize_log_weights(log_w)
+    increment = jnp.where(any_infinite, jnp.inf, jnp.where(any_finite, log_sum, -jnp.inf))
+    return normalized, increment.astype(normalized.dtype)
+
+
+def _propagate(key, ssm: GaussianSSM, particles, action) -> jax.Array:
+    """``s' = f(s, a) + Q^{1/2} eps`` for every particle."""
+    chol_q = linalg.cholesky(ssm.transition_cov)
+    noise = jax.random.normal(key, particles.shape, particles.dtype)
+    return jax.vmap(ssm.transition_fn, in_axes=(0, None))(particles, action) + linalg.mm(noise, chol_q.T)
+
+
+def _select_ancestors(key, log_weights, scheme: str, ess_threshold: float):
+    """Resampling decision: returns ``(ancestors (N,), prior log v (N,), resampled ())``."""
+    num = log_weights.shape[0]
+    identity = jnp.arange(num, dtype=jnp.int32)
+    if ess_threshold == 0.0:
+        return identity, log_weights, jnp.asarray(False)
+    indices = resampling_lib.resample(key, log_weights, num, scheme)
+    uniform = resampling_lib.uniform_log_weights(num, log_weights.dtype)
+    if ess_threshold >= 1.0:
+        return indices, uniform, jnp.asarray(True)
+    # Under vmap a lax.cond would run both branches anyway; a select is simpler.
+    do = resampling_lib.effective_sample_size(log_weights) < ess_threshold * num
+    return jnp.where(do, indices, identity), jnp.where(do, uniform, log_weights), do
+
+
+class _StepOut(NamedTuple):
+    belief: ParticleBelief
+    ancestors: jax.Array  # (N,)
+    log_likelihood: jax.Array  # ()
+    ess: jax.Array  # ()
+    resampled: jax.Array  # ()
+
+
+def _pf_initial(key, ssm: GaussianSSM, observation, num_particles: int, observation_log_prob) -> _StepOut:
+    """Prior draw and first update at ``t = 0``."""
+    dtype = ssm.init_mean.dtype
+    chol_0 = linalg.cholesky(ssm.init_cov)
+    noise = jax.random.normal(key, (num_particles, ssm.state_dim), dtype)
+    particles = ssm.init_mean[None, :] + linalg.mm(noise, chol_0.T)
+    log_lik = _observation_log_likelihoods(ssm, particles, observation, observation_log_prob)
+    log_weights, increment = _reweight(resampling_lib.uniform_log_weights(num_particles, dtype), log_lik)
+    return _StepOut(
+        ParticleBelief(particles, log_weights),
+        jnp.arange(num_particles, dtype=jnp.int32),
+        increment,
+        resampling_lib.effective_sample_size(log_weights),
+        jnp.asarray(False),
+    )
+
+
+def _pf_step(
+    key, ssm: GaussianSSM, belief: ParticleBelief, action, observation, scheme, ess_threshold, observation_log_prob
+) -> _StepOut:
+    """Resample, propagate, reweight: the single step shared by the online and offline filters."""
+    key_resample, key_propagate = jax.random.split(key)
+    ancestors, prior_log_weights, resampled = _select_ancestors(
+        key_resample, belief.log_weights, scheme, ess_threshold
+    )
+    particles = _propagate(key_propagate, ssm, belief.particles[ancestors], action)
+    log_lik = _observation_log_likelihoods(ssm, particles, observation, observation_log_prob)
+    log_weights, increment = _reweight(prior_log_weights, log_lik)
+    return _StepOut(
+        ParticleBelief(particles, log_weights),
+        ancestors,
+        increment,
+        resampling_lib.effective_sample_size(log_weights),
+        resampled,
+    )
+
+
+def _total_log_likelihood(increments: jax.Array) -> jax.Array:
+    # -inf (a zero estimate at some step) dominates, also over a +inf step.
+    return jnp.where(jnp.any(increments == -jnp.inf), -jnp.inf, jnp.sum(increments))
+
+
+# ---------------------------------------------------------------------------
+# Offline filter
+
+
+def bootstrap_particle_filter(
+    key: jax.Array,
+    ssm: GaussianSSM,
+    observations: ArrayLike,
+    actions: ArrayLike,
+    num_particles: int,
+    resampling: str = "systematic",
+    ess_threshold: float = 1.0,
+    observation_log_prob: ObservationLogProb | None = None,
+) -> ParticleFilterResult:
+    """Runs a bootstrap particle filter over a trajectory (one ``lax.scan``).
+
+    The algorithm, the log-likelihood estimate and the handling of missing
+    observations and degenerate weights are in the module docstring.
+
+    Args:
+      key: PRNG key (split into one key for the prior draw and one per step).
+      ssm: the model; with ``observation_log_prob`` its ``observation_fn`` and
+        ``observation_cov`` are not used.
+      observations: ``(T+1, O)``, NaN entries unobserved; with
+        ``observation_log_prob`` any ``(T+1, ...)`` array.
+      actions: ``(T, A)``.
+      num_particles: ``N`` (static).
+      resampling: ``"systematic"``, ``"stratified"`` or ``"multinomial"``.
+      ess_threshold: static, in ``[0, 1]``: resample before step ``t -> t+1``
+        when ``ESS_t < ess_threshold * N``; ``1.0`` resamples at every step and
+        ``0.0`` never (sequential importance sampling).
+      observation_log_prob: optional ``(state (D,), observation) -> ()``
+        replacing the Gaussian observation density.
+
+    Returns:
+      ``ParticleFilterResult`` with ``particles (T+1, N, D)``, normalized
+      ``log_weights (T+1, N)``, ``ancestors (T, N)``, ``log_likelihood ()``,
+      ``log_likelihood_increments (T+1,)``, ``ess (T+1,)`` and
+      ``resampled (T,)``.
+
+    Raises:
+      ValueError: naming the argument, on inconsistent shapes, an invalid
+        covariance, ``num_particles < 1``, an unknown ``resampling`` or an
+        ``ess_threshold`` outside ``[0, 1]`` (all at trace time).
+
+    >>> import jax, jax.numpy as jnp
+    >>> from embrl_jax import GaussianSSM, bootstrap_particle_filter
+    >>> ssm = GaussianSSM(lambda s, a: 0.9 * s + a, lambda s: s, 0.1 * jnp.eye(1),
+    ...                   jnp.eye(1), jnp.zeros(1), jnp.eye(1))
+    >>> result = jax.jit(lambda k, o, a: bootstrap_particle_filter(k, ssm, o, a, 256))(
+    ...     jax.random.PRNGKey(0), jnp.ones((11, 1)), jnp.zeros((10, 1)))
+    >>> result.particles.shape, result.ancestors.shape, result.log_likelihood.shape
+    ((11, 256, 1), (10, 256), ())
+    """
+    num_particles = _check_positive_int("num_particles", num_particles)
+    ess_threshold = _check_filter_options(resampling, ess_threshold, observation_log_prob)
+    custom = observation_log_prob is not None
+    check_trajectory(ssm, observations, actions, check_observation=not custom)
+    dtype = _filter_dtype(ssm, observations, custom)
+    ssm = _cast(ssm, dtype, custom)
+    observations = jnp.asarray(observations, dtype) if not custom else jnp.asarray(observations)
+    actions = jnp.asarray(actions)
+    if custom:
+        _check_log_prob_output(observation_log_prob, ssm.state_dim, dtype, observations[0])
+
+    key_init, key_steps = jax.random.split(key)
+    first = _pf_initial(key_init, ssm, observations[0], num_particles, observation_log_prob)
+    step_keys = jax.random.split(key_steps, actions.shape[0])
+
+    def _step(belief: ParticleBelief, inputs):
+        """Advances the weighted particles from t to t+1."""
+        key_t, action, observation = inputs
+        out = _pf_step(key_t, ssm, belief, action, observation, resampling, ess_threshold, observation_log_prob)
+        return out.belief, out
+
+    _, outs = jax.lax.scan(_step, first.belief, (step_keys, actions, observations[1:]))
+    increments = jnp.concatenate([first.log_likelihood[None], outs.log_likelihood])
+    return ParticleFilterResult(
+        particles=jnp.concatenate([first.belief.particles[None], outs.belief.particles]),
+        log_weights=jnp.concatenate([first.belief.log_weights[None], outs.belief.log_weights]),
+        ancestors=outs.ancestors,
+        log_likelihood=_total_log_likelihood(increments),
+        log_likelihood_increments=increments,
+        ess=jnp.concatenate([first.ess[None], outs.ess]),
+        resampled=outs.resampled,
+    )
+
+
+# ---------------------------------------------------------------------------
+# Online filter
+
+
+def _check_belief(ssm: GaussianSSM, belief: ParticleBelief) -> None:
+    p_shape = tuple(np.shape(belief.particles))
+    w_shape = tuple(np.shape(belief.log_weights))
+    if len(p_shape) != 2 or p_shape[1] != ssm.state_dim or w_shape != p_shape[:1]:
+        raise ValueError(
+            f"belief must have particles (N, {ssm.state_dim}) and log_weights (N,), got particles "
+            f"{p_shape} and log_weights {w_shape}"
+        )
+
+
+def _check_observation(ssm: GaussianSSM, observation, custom: bool) -> None:
+    if not custom and tuple(np.shape(observation)) != (ssm.obs_dim,):
+        raise ValueError(f"observation must have shape ({ssm.obs_dim},), got {tuple(np.shape(observation))}")
+
+
+def pf_init(
+    key: jax.Array,
+    ssm: GaussianSSM,
+    observation: ArrayLike,
+    num_particles: int,
+    observation_log_prob: ObservationLogProb | None = None,
+) -> ParticleBelief:
+    """Belief at ``t = 0``: ``N`` prior draws weighted by ``p(o_0 | s)``.
+
+    The offline filter's first step is this function (see the module
+    docstring on keys).
+
+    Args:
+      key: PRNG key.
+      ssm: the model.
+      observation: ``(O,)`` with NaN entries unobserved (any array with
+        ``observation_log_prob``).
+      num_particles: ``N`` (static).
+      observation_log_prob: optional custom observation log-density.
+
+    Returns:
+      ``ParticleBelief(particles (N, D), log_weights (N,))``.
+    """
+    num_particles = _check_positive_int("num_particles", num_particles)
+    _check_log_prob_arg(observation_log_prob)
+    custom = observation_log_prob is not None
+    check_ssm(ssm, check_observation=not custom)
+    _check_observation(ssm, observation, custom)
+    dtype = _filter_dtype(ssm, observation, custom)
+    ssm = _cast(ssm, dtype, custom)
+    observation = jnp.asarray(observation, dtype) if not custom else jnp.asarray(observation)
+    if custom:
+        _check_log_prob_output(observation_log_prob, ssm.state_dim, dtype, observation)
+    return _pf_initial(key, ssm, observation, num_particles, observation_log_prob).belief
+
+
+def pf_step(
+    key: jax.Array,
+    ssm: GaussianSSM,
+    belief: ParticleBelief,
+    action: ArrayLike,
+    observation: ArrayLike,
+    resampling: str = "systematic",
+    ess_threshold: float = 1.0,
+    observation_log_prob: ObservationLogProb | None = None,
+) -> ParticleBelief:
+    """Advances a particle belief by one action and one observation.
+
+    The same step as ``bootstrap_particle_filter``'s (resample if the ESS is
+    below ``ess_threshold * N``, propagate through the transition, reweight by
+    the observation density); with the filter's per-step keys the two agree.
+
+    Args:
+      key: PRNG key.
+      ssm: the model.
+      belief: the belief at ``t``.
+      action: ``(A,)``, the action ``a_t`` leading to ``s_{t+1}``.
+      observation: ``o_{t+1}``, ``(O,)`` with NaN entries unobserved (any
+        array with ``observation_log_prob``).
+      resampling: resampling scheme name.
+      ess_threshold: static, in ``[0, 1]`` (see ``bootstrap_particle_filter``).
+      observation_log_prob: optional custom observation log-density.
+
+    Returns:
+      the belief at ``t + 1``.
+
+    >>> import jax, jax.numpy as jnp
+    >>> from embrl_jax import GaussianSSM, pf_init, pf_step
+    >>> ssm = GaussianSSM(lambda s, a: s + a, lambda s: s, jnp.eye(1), jnp.eye(1),
+    ...                   jnp.zeros(1), jnp.eye(1))
+    >>> key_init, key_step = jax.random.split(jax.random.PRNGKey(0))
+    >>> belief = pf_init(key_init, ssm, jnp.ones(1), 100)
+    >>> belief = pf_step(key_step, ssm, belief, jnp.ones(1), jnp.full(1, 2.0))
+    >>> belief.particles.shape, belief.log_weights.shape
+    ((100, 1), (100,))
+    """
+    ess_threshold = _check_filter_options(resampling, ess_threshold, observation_log_prob)
+    custom = observation_log_prob is not None
+    if len(np.shape(action)) != 1:
+        raise ValueError(f"action must have shape (A,), got {tuple(np.shape(action))}")
+    check_ssm(ssm, action_dim=np.shape(action)[0], check_observation=not custom)
+    _check_belief(ssm, belief)
+    _check_observation(ssm, observation, custom)
+    dtype = _filter_dtype(ssm, observation, custom)
+    ssm = _cast(ssm, dtype, custom)
+    observation = jnp.asarray(observation, dtype) if not custom else jnp.asarray(observation)
+    if custom:
+        _check_log_prob_output(observation_log_prob, ssm.state_dim, dtype, observation)
+    belief = ParticleBelief(jnp.asarray(belief.particles, dtype), jnp.asarray(belief.log_weights, dtype))
+    out = _pf_step(key, ssm, belief, jnp.asarray(action), observation, resampling, ess_threshold, observation_log_prob)
+    return out.belief
+
+
+def particle_moments(particles: ArrayLike, log_weights: ArrayLike) -> tuple[jax.Array, jax.Array]:
+    """Weighted mean and covariance ``mu = sum_i w_i s^i``, ``Sigma = sum_i w_i (s^i - mu)(s^i - mu)^T``.
+
+    Particles of weight zero are ignored even when they are not finite.
+
+    Args:
+      particles: ``(..., N, D)``.
+      log_weights: ``(..., N)``, normalized or not.
+
+    Returns:
+      ``(mean (..., D), cov (..., D, D))``.
+    """
+    particles = jnp.asarray(particles)
+    normalized, _ = resampling_lib.normalize_log_weights(log_weights)
+    weights = jnp.exp(normalized).astype(particles.dtype)
+    x = jnp.where(weights[..., None] > 0, particles, jnp.zeros_like(particles))
+    mean = jnp.einsum("...n,...nd->...d", weights, x)
+    centered = jnp.where(weights[..., None] > 0, x - mean[..., None, :], jnp.zeros_like(x))
+    cov = jnp.einsum("...n,...nd,...ne->...de", weights, centered, centered)
+    return mean, linalg.symmetrize(cov)
+
+
+# ---------------------------------------------------------------------------
+# Smoothing
+
+
+def _check_filter_result(filter_result, actions=None) -> tuple[int, int, int]:
+    p_shape = tuple(np.shape(filter_result.particles))
+    w_shape = tuple(np.shape(filter_result.log_weights))
+    a_shape = tuple(np.shape(filter_result.ancestors))
+    if len(p_shape) != 3 or w_shape != p_shape[:2] or a_shape != (p_shape[0] - 1, p_shape[1]):
+        raise ValueError(
+            "filter_result must have particles (T+1, N, D), log_weights (T+1, N) and ancestors (T, N), got "
+            f"particles {p_shape}, log_weights {w_shape}, ancestors {a_shape}"
+        )
+    if actions is not None:
+        act_shape = tuple(np.shape(actions))
+        if len(act_shape) != 2 or act_shape[0] != p_shape[0] - 1:
+            raise ValueError(
+                f"actions must have shape ({p_shape[0] - 1}, A) to match filter_result with T+1 = "
+                f"{p_shape[0]} time steps, got {act_shape}"
+            )
+    return p_shape
+
+
+def _sample_rows(key, logits, fallback_log_weights) -> jax.Array:
+    """One index per row of ``logits (M, N)``, drawn with probability ``softmax(row)``.
+
+    A row with no finite entry (every transition density zero or NaN) falls
+    back to ``fallback_log_weights (N,)``.
+    """
+    logits = resampling_lib.sanitize_log_weights(logits)
+    row_ok = jnp.isfinite(jnp.max(logits, axis=-1, keepdims=True))
+    logits = jnp.where(row_ok, logits, fallback_log_weights[None, :])
+    return resampling_lib.categorical_rows(key, logits)
+
+
+def _whiten(chol, x) -> jax.Array:
+    """``L^{-1} x`` for the rows of ``x (K, D)``."""
+    return linalg.solve_lower(chol, x.T).T
+
+
+class _BackwardCarry(NamedTuple):
+    states: jax.Array  # (M, D) smoothed s_{t+1}
+    indices: jax.Array  # (M,) their indices among particles[t+1]
+
+
+def backward_simulation_smoother(
+    key: jax.Array,
+    ssm: GaussianSSM,
+    filter_result: ParticleFilterResult,
+    actions: ArrayLike,
+    num_samples: int,
+    method: str = "exact",
+    num_mcmc_steps: int = 1,
+) -> jax.Array:
+    """Backward-simulation particle smoother (FFBSi): trajectories from ``p(s_{0:T} | o_{0:T})``.
+
+    Draws ``s_T^m ~ w_T`` i.i.d., then for ``t = T-1, ..., 0`` and every
+    sample ``m`` (vectorized over ``m``)::
+
+        s_t^m = s_t^j,   P(j) ∝ w_t^j N(s_{t+1}^m; f(s_t^j, a_t), Q)
+
+    ``method="exact"`` evaluates that kernel over all ``N`` particles:
+    ``O(N M)`` per step, with ``f`` evaluated once per particle and shared by
+    the ``M`` samples. ``method="mcmc"`` is a cheaper approximation for large
+    ``N``: it starts ``j`` at the ancestor of the sample's particle at
+    ``t+1`` and takes ``num_mcmc_steps`` independent Metropolis-Hastings steps
+    with proposal ``j' ~ w_t``, accepted with probability ``min(1, N(s_{t+1};
+    f(s_t^{j'}), Q) / N(s_{t+1}; f(s_t^j), Q))`` (Bunch & Godsill 2013; Dau &
+    Chopin 2022). Each step leaves the exact kernel invariant, so more steps
+    approach it; cost ``O(M num_mcmc_steps + N)`` per step. If a sample's
+    transition density is zero (or NaN) for every particle, its kernel falls
+    back to the filter weights ``w_t``.
+
+    Args:
+      key: PRNG key.
+      ssm: the model (its transition function and covariance).
+      filter_result: output of ``bootstrap_particle_filter``.
+      actions: ``(T, A)``, the filter's actions.
+      num_samples: ``M`` (static).
+      method: ``"exact"`` or ``"mcmc"``.
+      num_mcmc_steps: Metropolis-Hastings steps per time step for ``"mcmc"``.
+
+    Returns:
+      ``(M, T+1, D)`` trajectories.
+
+    Raises:
+      ValueError: naming the argument, for ``num_samples < 1``, an unknown
+        ``method``, ``num_mcmc_steps < 1`` or shapes inconsistent with
+        ``filter_result``.
+    """
+    num_samples = _check_positive_int("num_samples", num_samples)
+    num_mcmc_steps = _check_positive_int("num_mcmc_steps", num_mcmc_steps)
+    if method not in BACKWARD_METHODS:
+        raise ValueError(f"method must be one of {BACKWARD_METHODS}, got {method!r}")
+    _, _, dim = _check_filter_result(filter_result, actions)
+    check_ssm(ssm, action_dim=np.shape(actions)[1], check_observation=False)
+    if dim != ssm.state_dim:
+        raise ValueError(f"filter_result particles have state dimension {dim}, ssm has {ssm.state_dim}")
+    particles = jnp.asarray(filter_result.particles)
+    log_weights = jnp.asarray(filter_result.log_weights, particles.dtype)
+    ancestors = jnp.asarray(filter_result.ancestors)
+    actions = jnp.asarray(actions)
+    chol_q = linalg.cholesky(jnp.asarray(ssm.transition_cov, particles.dtype))
+    transition = jax.vmap(ssm.transition_fn, in_axes=(0, None))
+
+    def _log_kernel(next_states, parents, action):
+        """``log N(s_{t+1}^m; f(s_t^j, a_t), Q)`` up to a constant per row, ``(M, J)``, for parents ``(J, D)``."""
+        pred = _whiten(chol_q, transition(parents, action))
+        target = _whiten(chol_q, next_states)
+        # -|x - y|^2 / 2 = x.y - |y|^2 / 2 - |x|^2 / 2; the last term is constant in a row,
+        # where only differences matter, so the kernel is one matrix product. Centering on
+        # the cloud keeps its rounding relative to the cloud's spread, not the states' size.
+        finite = jnp.all(jnp.isfinite(pred), axis=-1, keepdims=True)
+        count = jnp.maximum(jnp.sum(finite), 1)
+        center = jnp.sum(jnp.where(finite, pred, 0.0), axis=0, keepdims=True) / count
+        pred, target = pred - center, target - center
+        return target @ pred.T - 0.5 * jnp.sum(pred**2, axis=-1)[None, :]
+
+    def _diag_log_kernel(next_states, parents, action):
+        """``log N(s_{t+1}^m; f(parent^m, a_t), Q)`` up to a constant, ``(M,)``."""
+        diff = _whiten(chol_q, next_states - transition(parents, action))
+        return resampling_lib.sanitize_log_weights(-0.5 * jnp.sum(diff**2, axis=-1))
+
+    key_final, key_steps = jax.random.split(key)
+    final_idx = resampling_lib.multinomial(key_final, log_weights[-1], num_samples)
+    final = _BackwardCarry(particles[-1][final_idx], final_idx)
+
+    def _step(carry: _BackwardCarry, inputs):
+        """Draws every sample's s_t given its s_{t+1} from the backward kernel."""
+        key_t, particles_t, log_weights_t, ancestors_t, action = inputs
+        if method == "exact":
+            logits = log_weights_t[None, :] + _log_kernel(carry.states, particles_t, action)
+            idx = _sample_rows(key_t, logits, log_weights_t)
+        else:
+            idx = ancestors_t[carry.indices]
+            current = _diag_log_kernel(carry.states, particles_t[idx], action)
+            cdf = resampling_lib.normalized_cdf(log_weights_t)
+            for key_mh in jax.random.split(key_t, num_mcmc_steps):
+                key_prop, key_accept = jax.random.split(key_mh)
+                proposal = resampling_lib.inverse_cdf(
+                    cdf, jax.random.uniform(key_prop, (num_samples,), particles.dtype)
+                )
+                proposed = _diag_log_kernel(carry.states, particles_t[proposal], action)
+                log_u = jnp.log(jax.random.uniform(key_accept, (num_samples,), particles.dtype))
+                accept = log_u < resampling_lib.sanitize_log_weights(proposed - current)
+                # A current parent with NaN/-inf density is always left.
+                accept = accept | ~jnp.isfinite(current)
+                idx = jnp.where(accept, proposal, idx)
+                current = jnp.where(accept, proposed, current)
+        states = particles_t[idx]
+        return _BackwardCarry(states, idx), states
+
+    step_keys = jax.random.split(key_steps, actions.shape[0])
+    inputs = (step_keys, particles[:-1], log_weights[:-1], ancestors, actions)
+    _, states = jax.lax.scan(_step, final, inputs, reverse=True)
+    trajectories = jnp.concatenate([states, final.states[None]], axis=0)  # (T+1, M, D)
+    return jnp.swapaxes(trajectories, 0, 1)
+
+
+class _TraceCarry(NamedTuple):
+    indices: jax.Array  # (M,) indices among particles[t+1]
+
+
+def _trace(filter_result, final_indices) -> jax.Array:
+    """Follows ``final_indices`` among ``particles[T]`` back through the ancestors; ``(M, T+1, D)``."""
+    particles = jnp.asarray(filter_result.particles)
+
+    def _step(carry: _TraceCarry, ancestors_t):
+        """Moves every path from its particle at t+1 to that particle's parent at t."""
+        indices = ancestors_t[carry.indices]
+        return _TraceCarry(indices), indices
+
+    _, indices = jax.lax.scan(_step, _TraceCarry(final_indices), jnp.asarray(filter_result.ancestors), reverse=True)
+    indices = jnp.concatenate([indices, final_indices[None]], axis=0)  # (T+1, M)
+    paths = jnp.take_along_axis(particles, indices[:, :, None], axis=1)  # (T+1, M, D)
+    return jnp.swapaxes(paths, 0, 1)
+
+
+def trace_ancestors(key: jax.Array, filter_result: ParticleFilterResult, num_samples: int) -> jax.Array:
+    """Genealogy-traced paths: ``M`` terminal particles drawn by weight, followed back through their ancestors.
+
+    Draws ``i_T^m ~ w_T`` i.i.d. and sets ``i_t^m = ancestors[t, i_{t+1}^m]``;
+    the paths ``particles[t, i_t^m]`` approximate ``p(s_{0:T} | o_{0:T})``
+    (paper §VI-B), collapsing onto few distinct early states when the filter
+    resampled often (path degeneracy).
+
+    Args:
+      key: PRNG key.
+      filter_result: output of ``bootstrap_particle_filter``.
+      num_samples: ``M`` (static).
+
+    Returns:
+      ``(M, T+1, D)`` paths.
+    """
+    num_samples = _check_positive_int("num_samples", num_samples)
+    _check_filter_result(filter_result)
+    final = resampling_lib.multinomial(key, filter_result.log_weights[-1], num_samples)
+    return _trace(filter_result, final)
+
+
+def ancestral_paths(filter_result: ParticleFilterResult) -> jax.Array:
+    """The genealogy of every terminal particle, ``(N, T+1, D)``.
+
+    With the terminal weights ``filter_result.log_weights[-1]`` these paths
+    are the filter's weighted approximation of ``p(s_{0:T} | o_{0:T})``, the
+    Rao-Blackwellized version of ``trace_ancestors`` (no sampling).
+    """
+    _, num, _ = _check_filter_result(filter_result)
+    return _trace(filter_result, jnp.arange(num, dtype=jnp.int32))
+
+
+__all__ = [
+    "BACKWARD_METHODS",
+    "ObservationLogProb",
+    "ParticleBelief",
+    "ParticleFilterResult",
+    "ancestral_paths",
+    "backward_simulation_smoother",
+    "bootstrap_particle_filter",
+    "particle_moments",
+    "pf_init",
+    "pf_step",
+    "trace_ancestors",
+]
+
