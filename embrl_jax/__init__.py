@@ -1,7 +1,14 @@
 """embrl_jax: EMBRL, expectation-maximization model-based RL under partial observability."""
 
-from embrl_jax import linalg
-from embrl_jax.elbo import gaussian_entropy, gaussian_expected_log_joint
+from embrl_jax import buffer, em, linalg, models, ppo, task
+from embrl_jax.elbo import (
+    gaussian_entropy,
+    gaussian_expected_log_joint,
+    particle_entropy,
+    particle_expected_log_joint,
+    weighted_particle_entropy,
+)
+from embrl_jax.em import Batch, EMConfig, EMInfo, EMState, em_init, model_learning_step, regression_step
 from embrl_jax.filters.kalman import (
     GaussianBelief,
     GaussianFilterResult,
@@ -13,25 +20,62 @@ from embrl_jax.filters.kalman import (
     rts_smoother,
     sample_gaussian_posterior,
 )
+from embrl_jax.filters.particle import (
+    ParticleBelief,
+    ParticleFilterResult,
+    backward_simulation_smoother,
+    bootstrap_particle_filter,
+    pf_init,
+    pf_step,
+    trace_ancestors,
+)
+from embrl_jax.ppo import PPOConfig
 from embrl_jax.ssm import GaussianSSM, Trajectory, log_joint, sample_trajectory
+from embrl_jax.task import POMDP, TaskTrajectory, check_task
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "Batch",
+    "EMConfig",
+    "EMInfo",
+    "EMState",
     "GaussianBelief",
     "GaussianFilterResult",
     "GaussianPosterior",
     "GaussianSSM",
+    "POMDP",
+    "PPOConfig",
+    "ParticleBelief",
+    "ParticleFilterResult",
+    "TaskTrajectory",
     "Trajectory",
+    "backward_simulation_smoother",
+    "bootstrap_particle_filter",
+    "buffer",
+    "check_task",
     "ekf_init",
     "ekf_step",
+    "em",
+    "em_init",
     "extended_kalman_filter",
     "extended_kalman_smoother",
     "gaussian_entropy",
     "gaussian_expected_log_joint",
     "linalg",
     "log_joint",
+    "model_learning_step",
+    "models",
+    "particle_entropy",
+    "particle_expected_log_joint",
+    "pf_init",
+    "pf_step",
+    "ppo",
+    "regression_step",
     "rts_smoother",
     "sample_gaussian_posterior",
     "sample_trajectory",
+    "task",
+    "trace_ancestors",
+    "weighted_particle_entropy",
 ]

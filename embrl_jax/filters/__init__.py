@@ -1,4 +1,4 @@
-"""Bayesian state estimators: extended Kalman (``kalman``)."""
+"""Bayesian state estimators: extended Kalman (``kalman``) and particle (``particle``, ``resampling``)."""
 
 from embrl_jax.filters.kalman import (
     GaussianBelief,
@@ -11,15 +11,35 @@ from embrl_jax.filters.kalman import (
     rts_smoother,
     sample_gaussian_posterior,
 )
+from embrl_jax.filters.particle import (
+    ParticleBelief,
+    ParticleFilterResult,
+    ancestral_paths,
+    backward_simulation_smoother,
+    bootstrap_particle_filter,
+    particle_moments,
+    pf_init,
+    pf_step,
+    trace_ancestors,
+)
 
 __all__ = [
     "GaussianBelief",
     "GaussianFilterResult",
     "GaussianPosterior",
+    "ParticleBelief",
+    "ParticleFilterResult",
+    "ancestral_paths",
+    "backward_simulation_smoother",
+    "bootstrap_particle_filter",
     "ekf_init",
     "ekf_step",
     "extended_kalman_filter",
     "extended_kalman_smoother",
+    "particle_moments",
+    "pf_init",
+    "pf_step",
     "rts_smoother",
     "sample_gaussian_posterior",
+    "trace_ancestors",
 ]

@@ -1,0 +1,702 @@
+"""EMBRL model learning: E-step, evidence gating, M-step (paper §IV-VI, Algorithm 1 lines 7-15).
+
+One *model-learning step* takes a batch of B trajectories and runs up to
+``em_iterations`` EM iterations on it::
+
+    for i in EM iterations:                       # while the batch is active
+        E-step: filter (and smoother) with the inflated noise Q_hat (§V-A);
+                per trajectory, keep the posterior (filtered or smoothed)
+                with the higher ELBO under the learned Q_phi (§V-C)
+        for j in M-steps:                         # while this iteration is active
+            phi' = optax step on -Q(q, phi)
+            accept iff Q(q, phi') - Q(q, phi) >= -eps (§V-B)
+            on rejection: j == 0 (right after an E-step) ends the batch;
+                          j > 0 (after accepted updates) goes to the next E-step
+
+All of it is masked ``lax.scan``/``lax.cond`` (no Python control flow on
+traced values), so a step jit-compiles once and ``jax.vmap``s over seeds.
+
+Our reading of two points the paper leaves open, both documented in
+``EMConfig``: gating compares the batch mean of the per-trajectory ``Q``
+(nats per trajectory), and "the first EM iteration on each batch is always
+performed" means the first E-step and the first gated M-step always run (a
+rejected first M-step then leaves the model unchanged and ends the batch).
+
+Also here: prior-assisted E-steps (§V-F), reward-model learning on posterior
+means, and the baselines' model learners (TSR on true states, OR on
+observations) on the same model class and optimizer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from embrl_jax import models
+from embrl_jax.elbo import (
+    gaussian_entropy,
+    gaussian_expected_log_joint,
+    particle_entropy,
+    particle_expected_log_joint,
+    weighted_particle_entropy,
+)
+from embrl_jax.filters.kalman import GaussianPosterior, extended_kalman_filter, rts_smoother
+from embrl_jax.filters.particle import backward_simulation_smoother, bootstrap_particle_filter, trace_ancestors
+from embrl_jax.ssm import GaussianSSM
+
+_ESTIMATORS = ("pf", "ekf")
+_SMOOTHERS = ("backward", "ancestors")
+_INFLATIONS = ("offset", "scale")
+
+
+@dataclasses.dataclass(frozen=True)
+class EMConfig:
+    """Model-learning settings. Every default is our choice (none are published).
+
+    Attributes:
+      estimator: ``"pf"`` (P-EMBRL: bootstrap PF + particle smoother) or
+        ``"ekf"`` (EK-EMBRL: EKF + RTS smoother).
+      num_particles: PF particles N. 256: enough for D <= 6 tasks at R = I
+        while keeping an E-step on 16 trajectories cheap on CPU.
+      num_smoothed: smoothed trajectories M per trajectory for the Monte Carlo
+        Q. 32: Q's Monte Carlo error is then small next to its gains.
+      particle_smoother: ``"backward"`` (backward simulation, exact O(N M)
+        kernel) or ``"ancestors"`` (ancestor tracing only, no smoothing).
+      resampling: PF resampling scheme.
+      ess_threshold: PF resamples when ESS < threshold * N (1.0: always).
+      em_iterations: EM iterations per batch. 3: the posterior moves
+        noticeably between the first E-steps, little after.
+      m_steps: gradient steps per EM iteration. 20: a partial M-step
+        (generalized EM), small enough that gating rejects rarely.
+      learning_rate: Adam step size for the dynamics. 1e-3: larger steps
+        overshoot once Q_phi is small (Q is weighted by Q_phi^{-1}) and the
+        gate then rejects them.
+      max_grad_norm: global-norm gradient clipping (an early, poor posterior
+        can produce huge transition residuals).
+      hidden: hidden widths of the residual MLP.
+      init_noise: initial Q_phi diagonal.
+      min_noise: floor on the learned Q_phi diagonal (variance); keeps the
+        filter's noise from collapsing onto model error (paper §VIII).
+      inflation: ``"offset"`` (Q_hat = Q_phi + noise_offset I) or ``"scale"``
+        (Q_hat = s_k Q_phi, s_k = 1 + (noise_scale - 1) noise_scale_decay^k
+        after k model-learning steps).
+      noise_offset: the diagonal offset. 0.01: about the transition noise of
+        the tasks, so the filter never trusts the model more than the data.
+      noise_scale, noise_scale_decay: the annealed scale.
+      gate_updates: evidence-gated optimization on/off (off: plain EM).
+      gate_tolerance: eps, in nats per trajectory (Monte Carlo Q is noisy).
+      gate_steps: gate only during the first K model-learning steps (None:
+        always).
+      gate_smoothing: evidence-gated smoothing on/off (off: always smoothed).
+      gate_smoothing_steps: select only during the first K model-learning
+        steps, smoothed afterwards (None: always select). 10, as §V-C
+        suggests: early on the model is poor and smoothing can propagate its
+        errors; later the smoother is the better posterior. (With particles
+        the paper's plug-in entropies favour the filter, whose marginals are
+        wider, so selecting forever would rarely smooth.)
+      prior_steps: during the first K model-learning steps the first E-step
+        of each batch uses the prior transition model (§V-F).
+      reward_steps: Adam steps on the reward model per model-learning step
+        (used when the task's reward is not known).
+      reward_learning_rate: its step size.
+    """
+
+    estimator: str = "pf"
+    num_particles: int = 256
+    num_smoothed: int = 32
+    particle_smoother: str = "backward"
+    resampling: str = "systematic"
+    ess_threshold: float = 1.0
+    em_iterations: int = 3
+    m_steps: int = 20
+    learning_rate: float = 1e-3
+    max_grad_norm: float = 10.0
+    hidden: tuple[int, ...] = (64, 64)
+    init_noise: float = 0.1
+    min_noise: float = 1e-6
+    inflation: str = "offset"
+    noise_offset: float = 0.01
+    noise_scale: float = 4.0
+    noise_scale_decay: float = 0.98
+    gate_updates: bool = True
+    gate_tolerance: float = 0.0
+    gate_steps: int | None = None
+    gate_smoothing: bool = True
+    gate_smoothing_steps: int | None = 10
+    prior_steps: int = 0
+    reward_steps: int = 50
+    reward_learning_rate: float = 3e-3
+
+    def __post_init__(self):
+        _choice("estimator", self.estimator, _ESTIMATORS)
+        _choice("particle_smoother", self.particle_smoother, _SMOOTHERS)
+        _choice("inflation", self.inflation, _INFLATIONS)
+        _choice("resampling", self.resampling, ("systematic", "stratified", "multinomial"))
+        for name in ("num_particles", "num_smoothed", "em_iterations", "m_steps"):
+            _positive_int(name, getattr(self, name))
+        for name in ("reward_steps", "prior_steps"):
+            _nonnegative_int(name, getattr(self, name))
+        for name in ("gate_steps", "gate_smoothing_steps"):
+            if getattr(self, name) is not None:
+                _nonnegative_int(name, getattr(self, name))
+        for name in ("learning_rate", "max_grad_norm", "init_noise", "min_noise", "reward_learning_rate"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"EMConfig.{name} must be positive, got {getattr(self, name)!r}")
+        if not 0.0 < self.ess_threshold <= 1.0:
+            raise ValueError(f"EMConfig.ess_threshold must be in (0, 1], got {self.ess_threshold!r}")
+        if self.noise_offset < 0:
+            raise ValueError(f"EMConfig.noise_offset must be >= 0, got {self.noise_offset!r}")
+        if self.noise_scale < 1:
+            raise ValueError(f"EMConfig.noise_scale must be >= 1, got {self.noise_scale!r}")
+        if not 0.0 < self.noise_scale_decay <= 1.0:
+            raise ValueError(f"EMConfig.noise_scale_decay must be in (0, 1], got {self.noise_scale_decay!r}")
+        if self.gate_tolerance < 0:
+            raise ValueError(f"EMConfig.gate_tolerance must be >= 0, got {self.gate_tolerance!r}")
+        if not self.hidden or any((not isinstance(h, int)) or h <= 0 for h in self.hidden):
+            raise ValueError(f"EMConfig.hidden must be a non-empty tuple of positive ints, got {self.hidden!r}")
+
+
+def _choice(name, value, allowed):
+    if value not in allowed:
+        raise ValueError(f"EMConfig.{name} must be one of {allowed}, got {value!r}")
+
+
+def _positive_int(name, value):
+    if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+        raise ValueError(f"EMConfig.{name} must be a positive int, got {value!r}")
+
+
+def _nonnegative_int(name, value):
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise ValueError(f"EMConfig.{name} must be a non-negative int, got {value!r}")
+
+
+class EMState(NamedTuple):
+    """Carried model-learning state."""
+
+    dynamics: models.DynamicsParams
+    opt_state: Any  # optax state of the dynamics optimizer
+    reward: Any  # flax variables of the reward model (unused when the reward is known)
+    reward_opt_state: Any
+    step: jax.Array  # () int32, model-learning steps taken
+    step_scale: jax.Array  # () multiplier of the M-step update, halved on each rejection
+
+
+class EMInfo(NamedTuple):
+    """Diagnostics of one model-learning step (scalars unless noted)."""
+
+    elbo_before: jax.Array  # batch-mean ELBO at the first E-step, before any update
+    elbo_after: jax.Array  # batch-mean ELBO at the last E-step run, after its M-steps
+    accept_rate: jax.Array  # accepted / attempted M-steps
+    smoothed_fraction: jax.Array  # fraction of trajectories that used the smoothed posterior
+    em_iterations_run: jax.Array  # EM iterations performed (< em_iterations when a batch ended early)
+    q_diag: jax.Array  # (D,) diagonal of the learned Q_phi
+    m_loss: jax.Array  # -Q per trajectory per time step at the end
+    reward_loss: jax.Array  # reward-model MSE at the end (0 when the reward is known)
+
+
+class Batch(NamedTuple):
+    """A batch of B trajectories."""
+
+    observations: jax.Array  # (B, T+1, O) (or (B, T+1, ...) with a custom observation density)
+    actions: jax.Array  # (B, T, A)
+    rewards: jax.Array  # (B, T)
+
+
+def _dynamics_optimizer(config: EMConfig, learning_rate: float) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(learning_rate))
+
+
+def em_init(key: jax.Array, env, config: EMConfig, state_dim: int | None = None) -> EMState:
+    """Initial model-learning state for a task.
+
+    Args:
+      key: PRNG key.
+      env: the task (``state_dim``, ``action_dim``).
+      config: settings.
+      state_dim: model state size; default ``env.state_dim`` (OR passes the
+        observation size).
+
+    Returns:
+      ``EMState``.
+    """
+    key_dyn, key_rew = jax.random.split(key)
+    dim = env.state_dim if state_dim is None else state_dim
+    dynamics = models.init_dynamics(key_dyn, dim, env.action_dim, config.hidden, config.init_noise)
+    reward = models.init_reward(key_rew, dim, env.action_dim, config.hidden)
+    opt = _dynamics_optimizer(config, config.learning_rate)
+    rew_opt = optax.adam(config.reward_learning_rate)
+    return EMState(
+        dynamics, opt.init(dynamics), reward, rew_opt.init(reward), jnp.zeros((), jnp.int32), jnp.ones((), dynamics.chol_raw.dtype)
+    )
+
+
+def _floored(params: models.DynamicsParams, min_noise: float) -> models.DynamicsParams:
+    raw = params.chol_raw
+    diag = jnp.maximum(jnp.diagonal(raw), 0.5 * jnp.log(min_noise))
+    return params._replace(chol_raw=jnp.tril(raw, -1) + jnp.diag(diag))
+
+
+def filter_noise(params: models.DynamicsParams, config: EMConfig, step: jax.Array) -> jax.Array:
+    """The decoupled, inflated transition noise ``Q_hat`` used only by the E-step (§V-A)."""
+    q = models.noise_cov(params)
+    if config.inflation == "offset":
+        return q + config.noise_offset * jnp.eye(q.shape[-1], dtype=q.dtype)
+    scale = 1.0 + (config.noise_scale - 1.0) * config.noise_scale_decay ** step.astype(q.dtype)
+    return scale * q
+
+
+# ---------------------------------------------------------------------------
+# E-step: posteriors and their ELBOs, one trajectory (vmapped by the caller).
+
+
+class ParticlePosterior(NamedTuple):
+    """Trajectories representing ``q(s_{0:T})`` for the Monte Carlo ``Q``."""
+
+    trajectories: jax.Array  # (M, T+1, D)
+
+
+def expected_log_joint(ssm: GaussianSSM, posterior, observations, actions, observation_log_prob=None) -> jax.Array:
+    """``Q(phi; q)`` of one trajectory for either posterior type; ``()``."""
+    if isinstance(posterior, ParticlePosterior):
+        return particle_expected_log_joint(
+            ssm, posterior.trajectories, observations, actions, observation_log_prob=observation_log_prob
+        )
+    return gaussian_expected_log_joint(ssm, posterior, observations, actions)
+
+
+class EStepOut(NamedTuple):
+    posterior: Any  # GaussianPosterior or ParticlePosterior, the selected one
+    entropy: jax.Array  # () H(q) of the selected posterior
+    used_smoothed: jax.Array  # () bool
+    elbo: jax.Array  # () ELBO of the selected posterior under the learned model
+
+
+def _select(use_smoothed, smoothed, filtered):
+    return jax.tree_util.tree_map(lambda s, f: jnp.where(use_smoothed, s, f), smoothed, filtered)
+
+
+def e_step(
+    key: jax.Array,
+    filter_ssm: GaussianSSM,
+    model_ssm: GaussianSSM,
+    observations: jax.Array,
+    actions: jax.Array,
+    config: EMConfig,
+    select: jax.Array,
+    observation_log_prob: Callable | None = None,
+) -> EStepOut:
+    """Posterior of one trajectory with evidence-gated smoothing (§V-C).
+
+    Args:
+      key: PRNG key (particle estimator only).
+      filter_ssm: the model the filter/smoother runs on (``Q_hat``, or the prior).
+      model_ssm: the learned model (``Q_phi``) whose ELBO ranks the posteriors.
+      observations: ``(T+1, O)``.
+      actions: ``(T, A)``.
+      config: settings.
+      select: ``()`` bool; when False the smoothed posterior is used outright.
+      observation_log_prob: the task's custom observation density, if any.
+
+    Returns:
+      ``EStepOut``.
+    """
+    if config.estimator == "ekf":
+        filt = extended_kalman_filter(filter_ssm, observations, actions)
+        smooth = rts_smoother(filt)
+        filt = GaussianPosterior(filt.means, filt.covs, filt.cross_covs, filt.log_likelihood)
+        h_f, h_s = gaussian_entropy(filt), gaussian_entropy(smooth)
+        elbo_f = gaussian_expected_log_joint(model_ssm, filt, observations, actions) + h_f
+        elbo_s = gaussian_expected_log_joint(model_ssm, smooth, observations, actions) + h_s
+        use_s = jnp.logical_or(~select, elbo_s >= elbo_f)
+        return EStepOut(_select(use_s, smooth, filt), jnp.where(use_s, h_s, h_f), use_s, jnp.where(use_s, elbo_s, elbo_f))
+
+    key_pf, key_trace, key_smooth = jax.random.split(key, 3)
+    pf = bootstrap_particle_filter(
+        key_pf,
+        filter_ssm,
+        observations,
+        actions,
+        config.num_particles,
+        resampling=config.resampling,
+        ess_threshold=config.ess_threshold,
+        observation_log_prob=observation_log_prob,
+    )
+    traced = ParticlePosterior(trace_ancestors(key_trace, pf, config.num_smoothed))
+    h_f = weighted_particle_entropy(pf.particles, pf.log_weights)
+    elbo_f = expected_log_joint(model_ssm, traced, observations, actions, observation_log_prob) + h_f
+    if config.particle_smoother == "ancestors":
+        return EStepOut(traced, h_f, jnp.asarray(False), elbo_f)
+    smooth = ParticlePosterior(backward_simulation_smoother(key_smooth, filter_ssm, pf, actions, config.num_smoothed))
+    h_s = particle_entropy(smooth.trajectories)
+    elbo_s = expected_log_joint(model_ssm, smooth, observations, actions, observation_log_prob) + h_s
+    use_s = jnp.logical_or(~select, elbo_s >= elbo_f)
+    return EStepOut(_select(use_s, smooth, traced), jnp.where(use_s, h_s, h_f), use_s, jnp.where(use_s, elbo_s, elbo_f))
+
+
+# ---------------------------------------------------------------------------
+# The model-learning step.
+
+
+class _EMCarry(NamedTuple):
+    dynamics: models.DynamicsParams
+    opt_state: Any
+    step_scale: jax.Array  # ()
+    active: jax.Array  # () bool, the batch is still being optimized
+    accepted: jax.Array  # () int32 accepted M-steps
+    attempted: jax.Array  # () int32 attempted M-steps
+    iterations: jax.Array  # () int32 EM iterations run
+    elbo_before: jax.Array  # ()
+    elbo_after: jax.Array  # ()
+    smoothed: jax.Array  # () sum over iterations of the smoothed fraction
+    m_loss: jax.Array  # ()
+    means: jax.Array  # (B, T+1, D) posterior means of the last E-step (for the reward model)
+
+
+class _MCarry(NamedTuple):
+    dynamics: models.DynamicsParams
+    opt_state: Any
+    step_scale: jax.Array  # ()
+    running: jax.Array  # () bool, this EM iteration's M-steps continue
+    ended_batch: jax.Array  # () bool, the first M-step was rejected
+    accepted: jax.Array  # () int32
+    attempted: jax.Array  # () int32
+    loss: jax.Array  # ()
+
+
+def _posterior_means(posterior) -> jax.Array:
+    if isinstance(posterior, ParticlePosterior):
+        return jnp.mean(posterior.trajectories, axis=-3)
+    return posterior.means
+
+
+def _active_until(limit: int | None, step: jax.Array) -> jax.Array:
+    return jnp.asarray(True) if limit is None else step < limit
+
+
+def model_learning_step(
+    key: jax.Array,
+    state: EMState,
+    batch: Batch,
+    env,
+    config: EMConfig,
+    prior_ssm: GaussianSSM | None = None,
+) -> tuple[EMState, EMInfo]:
+    """One EMBRL model-learning step on a batch (Algorithm 1 lines 8-15).
+
+    Args:
+      key: PRNG key.
+      state: model-learning state.
+      batch: ``Batch`` of B trajectories.
+      env: the task's known parts: ``observation_fn``, ``observation_cov``,
+        ``init_mean``, ``init_cov``, ``reward_known`` and optionally
+        ``observation_log_prob``.
+      config: settings.
+      prior_ssm: a prior model (e.g. a task's ``prior_ssm(1)``); its transition
+        function replaces the learned one in the first E-step of each batch
+        during the first ``config.prior_steps`` model-learning steps, with
+        noise ``prior_ssm.transition_cov + noise_offset I``.
+
+    Returns:
+      ``(EMState, EMInfo)``.
+    """
+    observations, actions = batch.observations, batch.actions
+    if actions.ndim != 3:
+        raise ValueError(f"batch.actions must have shape (B, T, A), got {actions.shape}")
+    if observations.shape[:2] != (actions.shape[0], actions.shape[1] + 1):
+        raise ValueError(
+            f"batch.observations must have shape (B, T+1, ...) = ({actions.shape[0]}, {actions.shape[1] + 1}, ...),"
+            f" got {observations.shape}"
+        )
+    if config.prior_steps > 0 and prior_ssm is None:
+        raise ValueError("EMConfig.prior_steps > 0 needs a prior_ssm")
+    obs_log_prob = getattr(env, "observation_log_prob", None)
+    num_traj, horizon = actions.shape[0], actions.shape[1]
+    optimizer = _dynamics_optimizer(config, config.learning_rate)
+    gate_on = jnp.logical_and(config.gate_updates, _active_until(config.gate_steps, state.step))
+    select = jnp.logical_and(config.gate_smoothing, _active_until(config.gate_smoothing_steps, state.step))
+    key_em, key_reward = jax.random.split(key)
+
+    def batch_q(dynamics, posterior):
+        ssm = models.dynamics_ssm(dynamics, env)
+        values = jax.vmap(lambda q, o, a: expected_log_joint(ssm, q, o, a, obs_log_prob))(
+            posterior, observations, actions
+        )
+        return jnp.mean(values)
+
+    def run_e_step(key, dynamics, use_prior):
+        keys = jax.random.split(key, num_traj)
+        model_ssm = models.dynamics_ssm(dynamics, env)
+
+        def learned(_):
+            noise = filter_noise(dynamics, config, state.step)
+            ssm = models.dynamics_ssm(dynamics, env, noise=noise)
+            return jax.vmap(lambda k, o, a: e_step(k, ssm, model_ssm, o, a, config, select, obs_log_prob))(
+                keys, observations, actions
+            )
+
+        if prior_ssm is None or config.prior_steps == 0:
+            return learned(None)
+
+        def prior(_):
+            dim = prior_ssm.transition_cov.shape[-1]
+            noise = prior_ssm.transition_cov + config.noise_offset * jnp.eye(dim, dtype=prior_ssm.transition_cov.dtype)
+            ssm = model_ssm._replace(transition_fn=prior_ssm.transition_fn, transition_cov=noise)
+            return jax.vmap(lambda k, o, a: e_step(k, ssm, model_ssm, o, a, config, select, obs_log_prob))(
+                keys, observations, actions
+            )
+
+        return jax.lax.cond(use_prior, prior, learned, None)
+
+    def run_m_steps(m0: _MCarry, posterior) -> _MCarry:
+        loss_fn = lambda d: -batch_q(_floored(d, config.min_noise), posterior) / (horizon + 1)
+
+        def _m_step(carry: _MCarry, index):
+            """One gated gradient step on -Q (skipped once the iteration has stopped)."""
+
+            def run(c: _MCarry) -> _MCarry:
+                loss, grads = jax.value_and_grad(loss_fn)(c.dynamics)
+                updates, opt_state = optimizer.update(grads, c.opt_state, c.dynamics)
+                updates = jax.tree_util.tree_map(lambda u: c.step_scale * u, updates)
+                candidate = _floored(optax.apply_updates(c.dynamics, updates), config.min_noise)
+                new_loss = loss_fn(candidate)
+                improvement = (loss - new_loss) * (horizon + 1)  # Q(q, phi') - Q(q, phi), nats per trajectory
+                accept = jnp.logical_or(~gate_on, improvement >= -config.gate_tolerance)
+                pick = lambda new, old: jax.tree_util.tree_map(lambda x, y: jnp.where(accept, x, y), new, old)
+                # Not in the paper: a rejected update halves the step for the next
+                # attempt (accepted ones grow it back), so a batch retried later does
+                # not repeat the rejected step forever.
+                scale = jnp.where(accept, jnp.minimum(1.0, 1.25 * c.step_scale), jnp.maximum(0.5 * c.step_scale, 1e-3))
+                return _MCarry(
+                    dynamics=pick(candidate, c.dynamics),
+                    opt_state=pick(opt_state, c.opt_state),
+                    step_scale=scale,
+                    running=accept,
+                    ended_batch=jnp.logical_and(~accept, index == 0),
+                    accepted=c.accepted + accept.astype(jnp.int32),
+                    attempted=c.attempted + 1,
+                    loss=jnp.where(accept, new_loss, loss),
+                )
+
+            return jax.lax.cond(carry.running, run, lambda c: c, carry), None
+
+        m, _ = jax.lax.scan(_m_step, m0, jnp.arange(config.m_steps))
+        return m
+
+    def _em_iteration(carry: _EMCarry, inputs):
+        """E-step, then gated M-steps (skipped once the batch has ended)."""
+        index, key_iter = inputs
+
+        def run(c: _EMCarry) -> _EMCarry:
+            use_prior = jnp.logical_and(index == 0, state.step < config.prior_steps)
+            out = run_e_step(key_iter, c.dynamics, use_prior)
+            m0 = _MCarry(
+                c.dynamics, c.opt_state, c.step_scale, jnp.asarray(True), jnp.asarray(False), c.accepted, c.attempted, c.m_loss
+            )
+            m = run_m_steps(m0, out.posterior)
+            elbo_after = batch_q(m.dynamics, out.posterior) + jnp.mean(out.entropy)
+            return _EMCarry(
+                dynamics=m.dynamics,
+                opt_state=m.opt_state,
+                step_scale=m.step_scale,
+                active=~m.ended_batch,
+                accepted=m.accepted,
+                attempted=m.attempted,
+                iterations=c.iterations + 1,
+                elbo_before=jnp.where(index == 0, jnp.mean(out.elbo), c.elbo_before),
+                elbo_after=elbo_after,
+                smoothed=c.smoothed + jnp.mean(out.used_smoothed.astype(c.smoothed.dtype)),
+                m_loss=m.loss,
+                means=_posterior_means(out.posterior),
+            )
+
+        return jax.lax.cond(carry.active, run, lambda c: c, carry), None
+
+    dtype = jnp.result_type(state.dynamics.chol_raw)
+    dim = state.dynamics.chol_raw.shape[-1]
+    zero = jnp.zeros((), dtype)
+    c0 = _EMCarry(
+        dynamics=state.dynamics,
+        opt_state=state.opt_state,
+        step_scale=state.step_scale,
+        active=jnp.asarray(True),
+        accepted=jnp.zeros((), jnp.int32),
+        attempted=jnp.zeros((), jnp.int32),
+        iterations=jnp.zeros((), jnp.int32),
+        elbo_before=zero,
+        elbo_after=zero,
+        smoothed=zero,
+        m_loss=zero,
+        means=jnp.zeros((num_traj, horizon + 1, dim), dtype),
+    )
+    keys = jax.random.split(key_em, config.em_iterations)
+    c, _ = jax.lax.scan(_em_iteration, c0, (jnp.arange(config.em_iterations), keys))
+
+    reward, reward_opt_state, reward_loss = state.reward, state.reward_opt_state, zero
+    if not env.reward_known:
+        reward, reward_opt_state, reward_loss = fit_reward(
+            key_reward, state.reward, state.reward_opt_state, c.means, actions, batch.rewards, config
+        )
+    new_state = EMState(c.dynamics, c.opt_state, reward, reward_opt_state, state.step + 1, c.step_scale)
+    info = EMInfo(
+        elbo_before=c.elbo_before,
+        elbo_after=c.elbo_after,
+        accept_rate=c.accepted.astype(dtype) / jnp.maximum(c.attempted, 1).astype(dtype),
+        smoothed_fraction=c.smoothed / jnp.maximum(c.iterations, 1).astype(dtype),
+        em_iterations_run=c.iterations,
+        q_diag=jnp.diagonal(models.noise_cov(c.dynamics)),
+        m_loss=c.m_loss,
+        reward_loss=reward_loss,
+    )
+    return new_state, info
+
+
+def fit_reward(key, params, opt_state, states, actions, rewards, config: EMConfig):
+    """Adam steps on the reward model's MSE ``(r_t - r(s_t, a_t, s_{t+1}))^2``.
+
+    Args:
+      key: PRNG key (unused: full-batch steps; kept for a minibatch variant).
+      params, opt_state: reward model variables and optimizer state.
+      states: ``(B, T+1, D)`` state estimates (posterior means) or true states.
+      actions: ``(B, T, A)``.
+      rewards: ``(B, T)``.
+      config: ``reward_steps``, ``reward_learning_rate``, ``hidden``.
+
+    Returns:
+      ``(params, opt_state, final MSE)``.
+    """
+    del key
+    optimizer = optax.adam(config.reward_learning_rate)
+    states = jax.lax.stop_gradient(states)
+
+    def loss_fn(p):
+        predict = models.reward_fn(p)
+        pred = jax.vmap(jax.vmap(predict))(states[:, :-1], actions, states[:, 1:])
+        return jnp.mean((pred - rewards) ** 2)
+
+    def _step(carry, _):
+        """One reward-model Adam step."""
+        p, o = carry
+        loss, grads = jax.value_and_grad(loss_fn)(p)
+        updates, o = optimizer.update(grads, o, p)
+        return (optax.apply_updates(p, updates), o), loss
+
+    (params, opt_state), _ = jax.lax.scan(_step, (params, opt_state), None, length=config.reward_steps)
+    return params, opt_state, loss_fn(params)
+
+
+# ---------------------------------------------------------------------------
+# Baselines: regression on true states (TSR) or observations (OR).
+
+
+def regression_loss(dynamics: models.DynamicsParams, inputs: jax.Array, actions: jax.Array) -> jax.Array:
+    """One-step MSE of the mean map plus the Gaussian NLL of ``Q_phi`` on the (stopped) residuals.
+
+    The MSE trains ``net`` exactly as the paper's TSR/OR baselines; the NLL
+    term fits ``Q_phi`` (needed for PPO in the learned MDP) without changing
+    the mean's gradient.
+
+    Args:
+      dynamics: parameters.
+      inputs: ``(B, T+1, X)`` true states (TSR) or observations (OR).
+      actions: ``(B, T, A)``.
+
+    Returns:
+      ``()``.
+    """
+    f = models.transition_fn(dynamics)
+    pred = jax.vmap(jax.vmap(f))(inputs[:, :-1], actions)
+    resid = inputs[:, 1:] - pred
+    valid = jnp.all(jnp.isfinite(resid), axis=-1)
+    resid = jnp.where(valid[..., None], resid, 0.0)
+    count = jnp.maximum(jnp.sum(valid), 1)
+    mse = jnp.sum(resid**2) / count / resid.shape[-1]
+    chol = models.noise_chol(dynamics)
+    z = jax.scipy.linalg.solve_triangular(chol, jax.lax.stop_gradient(resid).reshape(-1, resid.shape[-1]).T, lower=True)
+    log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)))
+    nll = 0.5 * (jnp.sum(z**2) / count + log_det * jnp.mean(valid))
+    return mse + nll / resid.shape[-1]
+
+
+def regression_step(
+    key: jax.Array,
+    state: EMState,
+    inputs: jax.Array,
+    actions: jax.Array,
+    rewards: jax.Array,
+    config: EMConfig,
+    learn_reward: bool,
+) -> tuple[EMState, EMInfo]:
+    """A TSR/OR model-learning step: ``em_iterations * m_steps`` Adam steps on ``regression_loss``.
+
+    The same number of gradient steps, optimizer and model class as an EMBRL
+    step, so the comparison isolates how states are obtained.
+
+    Args:
+      key: PRNG key.
+      state: model-learning state.
+      inputs: ``(B, T+1, X)``: true states (TSR) or observations (OR).
+      actions: ``(B, T, A)``.
+      rewards: ``(B, T)``.
+      config: settings.
+      learn_reward: fit the reward model on ``inputs`` too.
+
+    Returns:
+      ``(EMState, EMInfo)`` (ELBO fields are 0).
+    """
+    optimizer = _dynamics_optimizer(config, config.learning_rate)
+    loss_fn = lambda d: regression_loss(_floored(d, config.min_noise), inputs, actions)
+
+    def _step(carry, _):
+        """One regression Adam step."""
+        d, o = carry
+        loss, grads = jax.value_and_grad(loss_fn)(d)
+        updates, o = optimizer.update(grads, o, d)
+        return (_floored(optax.apply_updates(d, updates), config.min_noise), o), loss
+
+    (dynamics, opt_state), _ = jax.lax.scan(
+        _step, (state.dynamics, state.opt_state), None, length=config.em_iterations * config.m_steps
+    )
+    dtype = jnp.result_type(dynamics.chol_raw)
+    reward, reward_opt_state, reward_loss = state.reward, state.reward_opt_state, jnp.zeros((), dtype)
+    if learn_reward:
+        reward, reward_opt_state, reward_loss = fit_reward(
+            key, state.reward, state.reward_opt_state, inputs, actions, rewards, config
+        )
+    zero = jnp.zeros((), dtype)
+    info = EMInfo(
+        elbo_before=zero,
+        elbo_after=zero,
+        accept_rate=jnp.ones((), dtype),
+        smoothed_fraction=zero,
+        em_iterations_run=jnp.asarray(config.em_iterations, jnp.int32),
+        q_diag=jnp.diagonal(models.noise_cov(dynamics)),
+        m_loss=loss_fn(dynamics),
+        reward_loss=reward_loss,
+    )
+    return EMState(dynamics, opt_state, reward, reward_opt_state, state.step + 1, state.step_scale), info
+
+
+def one_step_error(
+    dynamics: models.DynamicsParams, states: jax.Array, actions: jax.Array, true_next: jax.Array | None = None
+) -> jax.Array:
+    """Mean squared one-step prediction error of the learned mean map on true states.
+
+    Args:
+      dynamics: parameters.
+      states: ``(B, T+1, D)`` true states.
+      actions: ``(B, T, A)``.
+      true_next: optional ``(B, T, D)`` noise-free targets ``f(s_t, a_t)``
+        (default: the observed ``s_{t+1}``, which includes transition noise).
+
+    Returns:
+      ``()``: mean over trajectories, steps and state dimensions.
+    """
+    f = models.transition_fn(dynamics)
+    pred = jax.vmap(jax.vmap(f))(states[:, :-1], actions)
+    target = states[:, 1:] if true_next is None else true_next
+    return jnp.mean((pred - target) ** 2)

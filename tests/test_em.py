@@ -1,0 +1,205 @@
+"""EM model learning: system identification, gating, gated smoothing, plain-EM equivalence, vmap."""
+
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from embrl_jax import em, models
+from embrl_jax.filters.kalman import extended_kalman_filter, extended_kalman_smoother
+from embrl_jax.ssm import GaussianSSM
+from tests import reference
+
+ROT = 0.3
+A_TRUE = 0.95 * np.array([[np.cos(ROT), -np.sin(ROT)], [np.sin(ROT), np.cos(ROT)]])
+B_TRUE = np.array([[0.0], [0.5]])
+LINEAR = reference.LinearModel(
+    A=A_TRUE, B=B_TRUE, c=np.zeros(2), C=np.eye(2), d=np.zeros(2),
+    Q=0.01 * np.eye(2), R=0.1 * np.eye(2), m0=np.zeros(2), P0=np.eye(2),
+)  # fmt: skip
+
+
+def _env(model):
+    return types.SimpleNamespace(
+        state_dim=2,
+        action_dim=1,
+        observation_fn=lambda s: jnp.asarray(model.C, jnp.float32) @ s,
+        observation_cov=jnp.asarray(model.R, jnp.float32),
+        init_mean=jnp.asarray(model.m0, jnp.float32),
+        init_cov=jnp.asarray(model.P0, jnp.float32),
+        reward_known=True,
+        observation_log_prob=None,
+    )
+
+
+def _data(seed, num, horizon):
+    rng = np.random.default_rng(seed)
+    actions = rng.normal(size=(num, horizon, 1))
+    sims = [reference.simulate(rng, LINEAR, actions[i]) for i in range(num)]
+    states = np.stack([s for s, _ in sims])
+    observations = np.stack([o for _, o in sims])
+    batch = em.Batch(jnp.asarray(observations, jnp.float32), jnp.asarray(actions, jnp.float32), jnp.zeros((num, horizon)))
+    return states, batch
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ValueError, match="EMConfig.estimator must be one of"):
+        em.EMConfig(estimator="ukf")
+    with pytest.raises(ValueError, match="EMConfig.num_particles must be a positive int"):
+        em.EMConfig(num_particles=0)
+    with pytest.raises(ValueError, match="EMConfig.learning_rate must be positive"):
+        em.EMConfig(learning_rate=-1.0)
+    with pytest.raises(ValueError, match="EMConfig.ess_threshold must be in"):
+        em.EMConfig(ess_threshold=1.5)
+    with pytest.raises(ValueError, match="EMConfig.gate_steps must be a non-negative int"):
+        em.EMConfig(gate_steps=-2)
+    with pytest.raises(ValueError, match="EMConfig.hidden"):
+        em.EMConfig(hidden=())
+
+
+def test_ek_embrl_identifies_a_linear_gaussian_system():
+    env = _env(LINEAR)
+    states, batch = _data(0, 64, 50)
+    config = em.EMConfig(estimator="ekf", learning_rate=1e-3, noise_offset=0.0, hidden=(16, 16))
+    state = em.em_init(jax.random.key(0), env, config)
+
+    @jax.jit
+    def learn(key, state):
+        def _step(state, key):
+            """One model-learning step on the whole data set."""
+            return em.model_learning_step(key, state, batch, env, config)
+
+        return jax.lax.scan(_step, state, jax.random.split(key, 60))
+
+    state, infos = learn(jax.random.key(1), state)
+    true_ssm = reference.to_ssm(LINEAR, jnp.float32)
+    learned_ssm = models.dynamics_ssm(state.dynamics, env)
+    log_lik = jax.jit(jax.vmap(lambda o, a, s=None: extended_kalman_filter(learned_ssm, o, a).log_likelihood))
+    true_ll = jax.vmap(lambda o, a: extended_kalman_filter(true_ssm, o, a).log_likelihood)
+    start_ll = models.dynamics_ssm(em.em_init(jax.random.key(0), env, config).dynamics, env)
+    start = float(jnp.mean(jax.vmap(lambda o, a: extended_kalman_filter(start_ll, o, a).log_likelihood)(
+        batch.observations, batch.actions)))  # fmt: skip
+    ll_true = float(jnp.mean(true_ll(batch.observations, batch.actions)))
+    ll_learned = float(jnp.mean(log_lik(batch.observations, batch.actions)))
+    # EM climbs from far below to (at least) the true model's likelihood; a flexible
+    # model may exceed it slightly on finite data.
+    assert start < ll_true - 10.0
+    assert ll_learned > ll_true - 1.0, (start, ll_learned, ll_true)
+    # One-step error on true states: the true model's is the noise variance (0.01).
+    clean = np.einsum("ij,btj->bti", A_TRUE, states[:, :-1]) + np.einsum("ij,btj->bti", B_TRUE, np.asarray(batch.actions))
+    noisy_err_true = float(np.mean((states[:, 1:] - clean) ** 2))
+    noisy_err = float(em.one_step_error(state.dynamics, jnp.asarray(states, jnp.float32), batch.actions))
+    model_err = float(
+        em.one_step_error(state.dynamics, jnp.asarray(states, jnp.float32), batch.actions, jnp.asarray(clean, jnp.float32))
+    )
+    assert noisy_err < 1.3 * noisy_err_true, (noisy_err, noisy_err_true)
+    assert model_err < 0.3 * float(np.mean(np.diag(LINEAR.Q)))
+    q_diag = np.diag(np.asarray(models.noise_cov(state.dynamics)))
+    assert np.all(q_diag > 0.5 * 0.01) and np.all(q_diag < 2.0 * 0.01), q_diag
+    assert np.all(np.isfinite(np.asarray(infos.elbo_after)))
+
+
+_GATE_CONFIG = dict(estimator="ekf", em_iterations=1, m_steps=10, learning_rate=0.3, hidden=(16, 16))
+
+
+def _gating_run(gate, seed, batch):
+    env = _env(LINEAR)
+    config = em.EMConfig(gate_updates=gate, **_GATE_CONFIG)
+    state = em.em_init(jax.random.key(seed), env, config)
+    return em.model_learning_step(jax.random.key(seed + 100), state, batch, env, config)
+
+
+_gating_runs = jax.jit(jax.vmap(_gating_run, in_axes=(None, 0, 0)), static_argnums=0)
+
+
+def test_accepted_updates_never_lower_q():
+    # One EM iteration: the posterior (and so its entropy) is fixed, and elbo_after -
+    # elbo_before = Q(q, phi_final) - Q(q, phi_0), a chain of accepted updates. A step
+    # size far too large for this problem makes ungated Adam lower Q.
+    seeds = jnp.arange(6)
+    batches = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[_data(int(i), 8, 20)[1] for i in seeds])
+    _, gated = _gating_runs(True, seeds, batches)
+    _, ungated = _gating_runs(False, seeds, batches)
+    drop_gated = np.asarray(gated.elbo_after - gated.elbo_before)
+    drop_ungated = np.asarray(ungated.elbo_after - ungated.elbo_before)
+    assert np.all(drop_gated >= -1e-3 * np.abs(np.asarray(gated.elbo_before))), drop_gated  # float32 round-off
+    assert np.any(drop_ungated < -1.0), "the property must be able to fail"
+    assert np.all(np.asarray(ungated.accept_rate) == 1.0)
+    assert np.any(np.asarray(gated.accept_rate) < 1.0)
+
+
+def test_gating_off_is_plain_em():
+    env = _env(LINEAR)
+    _, batch = _data(3, 4, 15)
+    config = em.EMConfig(
+        estimator="ekf", em_iterations=2, m_steps=3, gate_updates=False, gate_smoothing=False, hidden=(8, 8)
+    )
+    state = em.em_init(jax.random.key(0), env, config)
+    new_state, info = jax.jit(lambda s: em.model_learning_step(jax.random.key(1), s, batch, env, config))(state)
+    # Plain EM written out: EKS with Q_hat, then Adam steps on -Q per time step.
+    optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate))
+    horizon = batch.actions.shape[1]
+
+    @jax.jit
+    def posterior(p):
+        ssm_hat = models.dynamics_ssm(p, env, noise=models.noise_cov(p) + config.noise_offset * jnp.eye(2))
+        return jax.vmap(lambda o, a: extended_kalman_smoother(ssm_hat, o, a))(batch.observations, batch.actions)
+
+    @jax.jit
+    def adam_step(p, opt_state, post):
+        def loss(p):
+            ssm = models.dynamics_ssm(p, env)
+            q = jax.vmap(lambda m, o, a: em.expected_log_joint(ssm, m, o, a))(post, batch.observations, batch.actions)
+            return -jnp.mean(q) / (horizon + 1)
+
+        updates, opt_state = optimizer.update(jax.grad(loss)(p), opt_state, p)
+        return optax.apply_updates(p, updates), opt_state
+
+    params, opt_state = state.dynamics, state.opt_state
+    for _ in range(config.em_iterations):
+        post = posterior(params)
+        for _ in range(config.m_steps):
+            params, opt_state = adam_step(params, opt_state, post)
+    for got, want in zip(jax.tree_util.tree_leaves(new_state.dynamics), jax.tree_util.tree_leaves(params)):
+        np.testing.assert_allclose(got, want, rtol=2e-4, atol=1e-6)
+    assert float(info.accept_rate) == 1.0 and int(info.em_iterations_run) == 2
+
+
+def test_gated_smoothing_prefers_filter_when_smoother_is_worse():
+    env = _env(LINEAR)
+    true_ssm = reference.to_ssm(LINEAR, jnp.float32)
+    _, batch = _data(4, 1, 20)
+    obs, act = batch.observations[0], batch.actions[0]
+    config = em.EMConfig(estimator="ekf")
+    # A confidently wrong filter model: constant drift, tiny noise. Its smoother drags
+    # the whole path along the wrong dynamics; the filter still follows the data.
+    wrong = true_ssm._replace(transition_fn=lambda s, a: s + 0.8, transition_cov=1e-4 * jnp.eye(2))
+    out = jax.jit(lambda o, a, sel: em.e_step(jax.random.key(0), wrong, true_ssm, o, a, config, sel))
+    chosen = out(obs, act, jnp.asarray(True))
+    assert not bool(chosen.used_smoothed)
+    forced = out(obs, act, jnp.asarray(False))
+    assert bool(forced.used_smoothed) and float(forced.elbo) < float(chosen.elbo)
+    # With the right model the smoother is the exact posterior and wins.
+    right = jax.jit(lambda o, a: em.e_step(jax.random.key(0), true_ssm, true_ssm, o, a, config, jnp.asarray(True)))
+    assert bool(right(obs, act).used_smoothed)
+
+
+def test_model_learning_step_vmaps_over_seeds():
+    env = _env(LINEAR)
+    _, batch = _data(5, 4, 10)
+    config = em.EMConfig(estimator="ekf", em_iterations=1, m_steps=2, hidden=(8, 8))
+
+    def run(key):
+        key_init, key_step = jax.random.split(key)
+        state = em.em_init(key_init, env, config)
+        return em.model_learning_step(key_step, state, batch, env, config)
+
+    states, infos = jax.jit(jax.vmap(run))(jax.random.split(jax.random.key(0), 3))
+    assert infos.elbo_after.shape == (3,)
+    leaves = jax.tree_util.tree_leaves(states.dynamics)
+    assert not np.allclose(leaves[0][0], leaves[0][1]), "different seeds give different models"
+    single_state, single_info = jax.jit(run)(jax.random.split(jax.random.key(0), 3)[1])
+    np.testing.assert_allclose(infos.elbo_after[1], single_info.elbo_after, rtol=1e-5)
