@@ -263,6 +263,8 @@ def weighted_particle_entropy(particles: ArrayLike, log_weights: ArrayLike) -> j
         raise ValueError(f"particles must have shape (T+1, N, D), got {particles.shape}")
     log_weights = jnp.asarray(log_weights)
     if log_weights.shape != particles.shape[:2]:
-        raise ValueError(f"log_weights must have shape {particles.shape[:2]} to match particles, got {log_weights.shape}")
+        raise ValueError(
+            f"log_weights must have shape {particles.shape[:2]} to match particles, got {log_weights.shape}"
+        )
     _, covs = particle_moments(particles, log_weights)
     return _plug_in_entropy(covs)

@@ -183,9 +183,9 @@ def test_backward_simulation_matches_rts(systematic_1000):
     var = np.diagonal(REF.smooth_covs, axis1=-2, axis2=-1)
     assert_mc_close(s.smooth_means, REF.smooth_means, np.sqrt(var / m), 2.5, "smoothed means")
     assert_mc_close(s.smooth_vars, var, np.sqrt(2 * var**2 / m), 2.5, "smoothed variances")
-    # The lag-one covariances test the backward kernel itself, not only the marginals.
-    v = np.diagonal(REF.smooth_covs, axis1=-2, axis2=-1)
-    iid = np.sqrt((v[1:, :, None] * v[:-1, None, :] + REF.smooth_cross**2) / m)
+    # The lag-one covariances test the backward kernel itself, not only the marginals;
+    # Var of a sample covariance of m Gaussian pairs: (s_i^2 s_j^2 + c_ij^2) / m.
+    iid = np.sqrt((var[1:, :, None] * var[:-1, None, :] + REF.smooth_cross**2) / m)
     assert_mc_close(s.smooth_cross, REF.smooth_cross, iid, 2.5, "smoothed lag-one covariances")
 
 
@@ -218,9 +218,10 @@ def test_log_likelihood_is_unbiased_and_converges(systematic_1000):
     _bias_corrected_check(small.log_likelihood, exact)
     # RMSE shrinks like 1/sqrt(N): sqrt(10) ~ 3.2 from N = 100 to 1000; 2 leaves room for K = 64 noise.
     # The absolute bound is ~5 x the observed RMSE at N = 1000 (0.09).
-    rmse = lambda ll: np.sqrt(np.mean((ll - exact) ** 2))  # noqa: E731
-    assert rmse(systematic_1000.log_likelihood) < rmse(small.log_likelihood) / 2
-    assert rmse(systematic_1000.log_likelihood) < 0.5
+    rmse_1000 = np.sqrt(np.mean((systematic_1000.log_likelihood - exact) ** 2))
+    rmse_100 = np.sqrt(np.mean((small.log_likelihood - exact) ** 2))
+    assert rmse_1000 < rmse_100 / 2
+    assert rmse_1000 < 0.5
 
 
 def _ratio_mean_and_se(log_lik, exact):
@@ -245,12 +246,13 @@ def test_adaptive_resampling_keeps_likelihood_unbiased(systematic_1000, adaptive
     assert_mc_close(adaptive_1000.filter_means, REF.filt_means, np.sqrt(var / 1000), 4.0, "adaptive means")
 
 
-@pytest.mark.parametrize("scheme", ["multinomial"])  # stratified shares its code path (resample) with both
-def test_other_schemes_match_kalman(scheme):
-    s = _summary64(4, 1000, resampling=scheme)
+def test_multinomial_resampling_matches_kalman():
+    # (Stratified resampling goes through the same dispatch; its unbiasedness is
+    # tested in test_resampling.py. One scheme here keeps the compile count down.)
+    s = _summary64(4, 1000, resampling="multinomial")
     _bias_corrected_check(s.log_likelihood, REF.log_likelihood)
     var = np.diagonal(REF.filt_covs, axis1=-2, axis2=-1)
-    assert_mc_close(s.filter_means, REF.filt_means, np.sqrt(var / 1000), 4.0, f"{scheme} means")
+    assert_mc_close(s.filter_means, REF.filt_means, np.sqrt(var / 1000), 4.0, "multinomial means")
 
 
 def test_float32_matches_kalman():
@@ -283,8 +285,10 @@ def _scalar_ssm(dtype=jnp.float32, obs_var=0.1):
     )
 
 
-@functools.partial(jax.jit, static_argnames=("ess_threshold",))
-def _offline_and_online(key, observations, actions, ess_threshold):
+@jax.jit
+def _offline_and_online(key, observations, actions):
+    # Adaptive resampling exercises both branches of the resampling decision.
+    ess_threshold = 0.5
     ssm = to_ssm(MODEL, jnp.float32)
     offline = bootstrap_particle_filter(key, ssm, observations, actions, 200, ess_threshold=ess_threshold)
     key_init, key_steps = jax.random.split(key)
@@ -301,10 +305,10 @@ def _offline_and_online(key, observations, actions, ess_threshold):
     return offline, belief, online
 
 
-@pytest.mark.parametrize("ess_threshold", [0.5])  # exercises both branches of the resampling decision
-def test_online_steps_reproduce_offline_filter(ess_threshold):
+def test_online_steps_reproduce_offline_filter():
     obs, act = jnp.asarray(OBSERVATIONS, jnp.float32), jnp.asarray(ACTIONS, jnp.float32)
-    offline, first, online = _offline_and_online(jax.random.PRNGKey(11), obs, act, ess_threshold)
+    offline, first, online = _offline_and_online(jax.random.PRNGKey(11), obs, act)
+    assert 0 < int(offline.resampled.sum()) < T
     np.testing.assert_allclose(first.particles, offline.particles[0], rtol=1e-6)
     np.testing.assert_allclose(online.particles, offline.particles[1:], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(online.log_weights, offline.log_weights[1:], rtol=1e-5, atol=1e-5)
@@ -553,9 +557,10 @@ def test_filter_bad_arguments_raise_naming_them(kwargs, match):
         "num_particles": 10,
     }
     args.update(kwargs)
+    ssm = to_ssm(MODEL, jnp.float32)
     with pytest.raises(ValueError, match=match):
         # The checks run at trace time, so tracing alone (no compile) must raise.
-        jax.eval_shape(lambda key: bootstrap_particle_filter(key, to_ssm(MODEL, jnp.float32), **args), jax.random.PRNGKey(0))
+        jax.eval_shape(lambda key: bootstrap_particle_filter(key, ssm, **args), jax.random.PRNGKey(0))
 
 
 def test_smoother_and_online_bad_arguments_raise_naming_them():
@@ -567,13 +572,14 @@ def test_smoother_and_online_bad_arguments_raise_naming_them():
     act = jnp.zeros((T, 1))
     belief = ParticleBelief(jnp.zeros((8, 2)), jnp.zeros(8))
     short = result._replace(ancestors=jax.ShapeDtypeStruct((T - 1, 8), jnp.int32))
+    wrong_belief = belief._replace(log_weights=jnp.zeros(3))
     cases = [
         ("num_samples", result, lambda r: backward_simulation_smoother(key, ssm, r, act, 0)),
         ("actions", result, lambda r: backward_simulation_smoother(key, ssm, r, jnp.zeros((T - 1, 1)), 4)),
         ("method", result, lambda r: backward_simulation_smoother(key, ssm, r, act, 4, method="fast")),
         ("filter_result", short, lambda r: trace_ancestors(key, r, 4)),
         ("num_samples", result, lambda r: trace_ancestors(key, r, -1)),
-        ("belief", None, lambda _: pf_step(key, ssm, belief._replace(log_weights=jnp.zeros(3)), jnp.zeros(1), jnp.zeros(2))),
+        ("belief", None, lambda _: pf_step(key, ssm, wrong_belief, jnp.zeros(1), jnp.zeros(2))),
         ("observation", None, lambda _: pf_step(key, ssm, belief, jnp.zeros(1), jnp.zeros(3))),
         ("action", None, lambda _: pf_step(key, ssm, belief, jnp.zeros((1, 1)), jnp.zeros(2))),
         ("num_particles", None, lambda _: pf_init(key, ssm, jnp.zeros(2), 0)),
