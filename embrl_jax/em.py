@@ -78,14 +78,22 @@ class EMConfig:
       max_grad_norm: global-norm gradient clipping (an early, poor posterior
         can produce huge transition residuals).
       hidden: hidden widths of the residual MLP.
-      init_noise: initial Q_phi diagonal.
+      init_noise: initial Q_phi diagonal. 0.01: ten times the tasks'
+        transition noise, so the first E-steps follow the data, while EM's slow
+        contraction of Q_phi (see noise_offset) still reaches the truth.
       min_noise: floor on the learned Q_phi diagonal (variance); keeps the
         filter's noise from collapsing onto model error (paper §VIII).
       inflation: ``"offset"`` (Q_hat = Q_phi + noise_offset I) or ``"scale"``
         (Q_hat = s_k Q_phi, s_k = 1 + (noise_scale - 1) noise_scale_decay^k
         after k model-learning steps).
-      noise_offset: the diagonal offset. 0.01: about the transition noise of
-        the tasks, so the filter never trusts the model more than the data.
+      noise_offset, noise_offset_decay: the diagonal offset, annealed as
+        ``noise_offset * noise_offset_decay^k`` after k model-learning steps.
+        A fixed offset biases the learned Q_phi upward by far more than the
+        offset itself: when observations are much noisier than the dynamics,
+        the M-step's Q_phi is nearly the Q_hat the E-step smoothed with (on
+        pendulum, Q* ~ 0.93 Q_hat + 0.07 Q_true per EM iteration), so a fixed
+        offset d settles Q_phi near Q_true + 13 d. 1e-3 decaying by 0.9: about
+        the tasks' transition noise at first, negligible after ~40 steps.
       noise_scale, noise_scale_decay: the annealed scale.
       gate_updates: evidence-gated optimization on/off (off: plain EM).
       gate_tolerance: eps, in nats per trajectory (Monte Carlo Q is noisy).
@@ -116,10 +124,11 @@ class EMConfig:
     learning_rate: float = 1e-3
     max_grad_norm: float = 10.0
     hidden: tuple[int, ...] = (64, 64)
-    init_noise: float = 0.1
+    init_noise: float = 0.01
     min_noise: float = 1e-6
     inflation: str = "offset"
-    noise_offset: float = 0.01
+    noise_offset: float = 1e-3
+    noise_offset_decay: float = 0.9
     noise_scale: float = 4.0
     noise_scale_decay: float = 0.98
     gate_updates: bool = True
@@ -152,6 +161,8 @@ class EMConfig:
             raise ValueError(f"EMConfig.noise_offset must be >= 0, got {self.noise_offset!r}")
         if self.noise_scale < 1:
             raise ValueError(f"EMConfig.noise_scale must be >= 1, got {self.noise_scale!r}")
+        if not 0.0 < self.noise_offset_decay <= 1.0:
+            raise ValueError(f"EMConfig.noise_offset_decay must be in (0, 1], got {self.noise_offset_decay!r}")
         if not 0.0 < self.noise_scale_decay <= 1.0:
             raise ValueError(f"EMConfig.noise_scale_decay must be in (0, 1], got {self.noise_scale_decay!r}")
         if self.gate_tolerance < 0:
@@ -245,7 +256,8 @@ def filter_noise(params: models.DynamicsParams, config: EMConfig, step: jax.Arra
     """The decoupled, inflated transition noise ``Q_hat`` used only by the E-step (§V-A)."""
     q = models.noise_cov(params)
     if config.inflation == "offset":
-        return q + config.noise_offset * jnp.eye(q.shape[-1], dtype=q.dtype)
+        offset = config.noise_offset * config.noise_offset_decay ** step.astype(q.dtype)
+        return q + offset * jnp.eye(q.shape[-1], dtype=q.dtype)
     scale = 1.0 + (config.noise_scale - 1.0) * config.noise_scale_decay ** step.astype(q.dtype)
     return scale * q
 

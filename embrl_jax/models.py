@@ -11,8 +11,7 @@ two hidden layers of 64 tanh units — enough for the paper's low-dimensional
 tasks, small enough for CPU training; the output layer starts at zero so the
 initial model is the identity map ``s' = s`` (a neutral start for the first
 E-step, where a random residual would drag the filter away from the data);
-``Q_phi`` starts at ``0.1 I`` (broad enough that the first E-steps follow the
-observations).
+``Q_phi`` starts at ``init_noise * I`` (``EMConfig.init_noise``).
 """
 
 from __future__ import annotations
