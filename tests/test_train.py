@@ -1,0 +1,93 @@
+"""The outer loop: configuration, one compilation, determinism, vmapped seeds, chunking."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from embrl_jax import em, ppo
+from embrl_jax.train import METHODS, Metrics, TrainConfig, make_train
+
+TINY = TrainConfig(
+    num_outer_steps=2,
+    trajectories_per_step=2,
+    buffer_capacity=4,
+    batch_size=2,
+    model_steps=1,
+    eval_episodes=2,
+    execution_particles=16,
+    em=em.EMConfig(num_particles=16, num_smoothed=4, em_iterations=1, m_steps=2, hidden=(8, 8)),
+    ppo=ppo.PPOConfig(num_envs=4, rollout_length=8, num_updates=2, num_epochs=1, num_minibatches=2, hidden_sizes=(8,)),
+)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return envs.make("pendulum", horizon=10)
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("method", "dreamer", "TrainConfig.method must be one of"),
+        ("num_outer_steps", 0, "TrainConfig.num_outer_steps must be a positive int"),
+        ("batch_size", 8, r"TrainConfig.batch_size \(8\) must not exceed buffer_capacity \(4\)"),
+        ("exploration_cov", -0.1, "TrainConfig.exploration_cov must be >= 0"),
+        ("em", {"lr": 1}, "TrainConfig.em must be an EMConfig"),
+    ],
+)
+def test_config_errors_name_the_field(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(TINY, **{field: value})
+
+
+@pytest.fixture(scope="module")
+def p_embrl(env):
+    train = jax.jit(make_train(env, TINY))
+    return train, train(jax.random.key(0))
+
+
+def test_one_compilation_and_determinism(p_embrl):
+    train, (state, metrics) = p_embrl
+    again_state, again = train(jax.random.key(0))
+    assert train._cache_size() == 1
+    for a, b in zip(metrics, again):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert metrics.eval_return.shape == (TINY.num_outer_steps,)
+    np.testing.assert_array_equal(np.asarray(metrics.env_steps), [20, 40])
+    for name in Metrics._fields:
+        value = np.asarray(getattr(metrics, name))
+        assert np.all(np.isfinite(value)), name
+
+
+def test_vmapped_seeds_differ_and_reproduce(env, p_embrl):
+    train, (_, single) = p_embrl
+    keys = jax.random.split(jax.random.key(3), 2)
+    _, batched = jax.jit(jax.vmap(make_train(env, TINY)))(keys)
+    assert not np.allclose(batched.eval_return[0], batched.eval_return[1])
+    _, first = train(keys[0])
+    np.testing.assert_allclose(batched.eval_return[0], first.eval_return, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(batched.model_error[0], first.model_error, rtol=1e-4, atol=1e-6)
+
+
+def test_chunks_continue_the_same_run(env, p_embrl):
+    _, (_, whole) = p_embrl
+    train = make_train(env, TINY)
+    chunk = jax.jit(train.chunk, static_argnums=1)
+    state = train.init(jax.random.key(0))
+    state, first = chunk(state, 1)
+    state, second = chunk(state, 1)
+    np.testing.assert_allclose(
+        np.concatenate([first.eval_return, second.eval_return]), whole.eval_return, rtol=1e-5, atol=1e-5
+    )
+
+
+@pytest.mark.parametrize("method", [m for m in METHODS if m != "p-embrl"])
+def test_every_method_runs(env, method):
+    _, metrics = jax.jit(make_train(env, dataclasses.replace(TINY, method=method, num_outer_steps=1)))(
+        jax.random.key(1)
+    )
+    assert np.all(np.isfinite(np.asarray(metrics.eval_return)))
+    assert np.all(np.isfinite(np.asarray(metrics.model_error)))
