@@ -1,6 +1,6 @@
 """embrl_jax: EMBRL, expectation-maximization model-based RL under partial observability."""
 
-from embrl_jax import buffer, em, linalg, models, ppo, task
+from embrl_jax import buffer, em, linalg, models, ppo, rollout, task, train
 from embrl_jax.elbo import (
     gaussian_entropy,
     gaussian_expected_log_joint,
@@ -32,6 +32,7 @@ from embrl_jax.filters.particle import (
 from embrl_jax.ppo import PPOConfig
 from embrl_jax.ssm import GaussianSSM, Trajectory, log_joint, sample_trajectory
 from embrl_jax.task import POMDP, TaskTrajectory, check_task
+from embrl_jax.train import Metrics, TrainConfig, TrainState, make_train
 
 __version__ = "0.1.0"
 
@@ -44,11 +45,14 @@ __all__ = [
     "GaussianFilterResult",
     "GaussianPosterior",
     "GaussianSSM",
+    "Metrics",
     "POMDP",
     "PPOConfig",
     "ParticleBelief",
     "ParticleFilterResult",
     "TaskTrajectory",
+    "TrainConfig",
+    "TrainState",
     "Trajectory",
     "backward_simulation_smoother",
     "bootstrap_particle_filter",
@@ -63,6 +67,7 @@ __all__ = [
     "gaussian_entropy",
     "gaussian_expected_log_joint",
     "linalg",
+    "make_train",
     "log_joint",
     "model_learning_step",
     "models",
@@ -72,10 +77,12 @@ __all__ = [
     "pf_step",
     "ppo",
     "regression_step",
+    "rollout",
     "rts_smoother",
     "sample_gaussian_posterior",
     "sample_trajectory",
     "task",
     "trace_ancestors",
+    "train",
     "weighted_particle_entropy",
 ]

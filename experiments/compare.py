@@ -1,0 +1,81 @@
+"""Final evaluation return of each method on one task, over vmapped seeds.
+
+    python -m experiments.compare --env pendulum --methods p-embrl,or,tsr --seeds 5 [--outer-steps N]
+
+Each method runs ``make_train`` with its default ``TrainConfig`` (our
+choices, see ``embrl_jax/train.py``), all seeds in one ``jax.vmap``. Prints a
+markdown table: mean final return with a 95% Student-t interval, the score
+normalized as (method - random) / (TSR - random) when TSR is among the
+methods, and wall time. Writes ``runs/compare_<env>.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import numpy as np
+from scipy import stats
+
+import envs
+from benchmarks._util import machine
+from embrl_jax.train import TrainConfig, make_train, random_return
+
+
+def interval(values):
+    values = np.asarray(values, np.float64)
+    if len(values) < 2:
+        return float(values.mean()), float("nan")
+    half = stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values))
+    return float(values.mean()), float(half)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="pendulum")
+    parser.add_argument("--methods", default="p-embrl,or,tsr")
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--outer-steps", type=int, default=None)
+    args = parser.parse_args()
+    env = envs.make(args.env)
+    keys = jax.random.split(jax.random.key(0), args.seeds)
+    rand = float(random_return(env, jax.random.key(123), 64))
+    results = {}
+    for method in args.methods.split(","):
+        config = TrainConfig(method=method)
+        if args.outer_steps:
+            config = dataclasses.replace(config, num_outer_steps=args.outer_steps)
+        start = time.perf_counter()
+        _, metrics = jax.jit(jax.vmap(make_train(env, config)))(keys)
+        final = np.asarray(metrics.eval_return)[:, -1]
+        results[method] = {
+            "final_returns": final.tolist(),
+            "curve_mean": np.asarray(metrics.eval_return).mean(0).tolist(),
+            "model_error": np.asarray(metrics.model_error)[:, -1].tolist(),
+            "estimation_error": np.asarray(metrics.estimation_error)[:, -1].tolist(),
+            "env_steps": int(np.asarray(metrics.env_steps)[0, -1]),
+            "seconds": time.perf_counter() - start,
+        }
+        print(method, results[method], flush=True)
+    tsr = np.mean(results["tsr"]["final_returns"]) if "tsr" in results else None
+    print(f"\n{args.env}: {args.seeds} seeds, random policy return {rand:.1f}; machine: {machine()}\n")
+    print("| method | final return (mean ± 95% CI) | normalized | model error | estimation error | wall (s, all seeds) |")
+    print("|---|---|---|---|---|---|")
+    for method, r in results.items():
+        mean, half = interval(r["final_returns"])
+        norm = f"{(mean - rand) / (tsr - rand):.2f}" if tsr is not None and tsr != rand else "-"
+        print(
+            f"| {method} | {mean:.1f} ± {half:.1f} | {norm} | {np.nanmean(r['model_error']):.4f} | "
+            f"{np.nanmean(r['estimation_error']):.3f} | {r['seconds']:.0f} |"
+        )
+    os.makedirs("runs", exist_ok=True)
+    with open(f"runs/compare_{args.env}.json", "w") as f:
+        json.dump({"random_return": rand, "results": results}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
