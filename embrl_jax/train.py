@@ -23,7 +23,8 @@ checkpoint between chunks.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+from types import SimpleNamespace
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -142,8 +143,6 @@ def _model_dim(env, config: TrainConfig) -> int:
 
 def _or_known_parts(env):
     """The OR model's 'state' is the observation: its initial distribution and identity observation."""
-    from types import SimpleNamespace
-
     ssm = env.true_ssm()
     mean0 = ssm.observation_fn(jnp.asarray(env.init_mean))
     jac = jax.jacfwd(ssm.observation_fn)(jnp.asarray(env.init_mean))
