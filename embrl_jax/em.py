@@ -282,6 +282,8 @@ def expected_log_joint(ssm: GaussianSSM, posterior, observations, actions, obser
 
 
 class EStepOut(NamedTuple):
+    """The E-step's selected posterior of one trajectory."""
+
     posterior: Any  # GaussianPosterior or ParticlePosterior, the selected one
     entropy: jax.Array  # () H(q) of the selected posterior
     used_smoothed: jax.Array  # () bool

@@ -64,9 +64,12 @@ class TrainConfig:
     exploration_cov: float = 0.2
     eval_episodes: int = 8
     execution_particles: int = 256
-    em: em.EMConfig = dataclasses.field(
-        default_factory=lambda: em.EMConfig(init_noise=0.01, noise_offset=1e-3, gate_tolerance=1.0)
-    )
+    # EM defaults, except a gate tolerance of 1 nat per trajectory: Adam's
+    # steps oscillate by about that much near a fit, and a strict gate would
+    # reject them and stall learning (paper §V-B suggests such a tolerance).
+    em: em.EMConfig = dataclasses.field(default_factory=lambda: em.EMConfig(gate_tolerance=1.0))
+    # 20 PPO updates (82k model steps) per outer step, warm-started: 10 outer
+    # steps give PPO about as many updates as it needs on the true pendulum.
     ppo: ppo.PPOConfig = dataclasses.field(default_factory=lambda: ppo.PPOConfig(num_updates=20))
 
     def __post_init__(self):
