@@ -174,6 +174,11 @@ def make_train(env, config: TrainConfig):
     """
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
+    if config.method == "or" and tuple(getattr(env, "obs_shape", (env.obs_dim,))) != (env.obs_dim,):
+        raise ValueError(
+            f"method 'or' models observations as states and needs a flat observation of shape ({env.obs_dim},); "
+            f"this task's observations have shape {tuple(env.obs_shape)}"
+        )
     em_config = config.em_config
     estimator = config.execution_estimator
     model_dim = _model_dim(env, config)

@@ -91,3 +91,8 @@ def test_every_method_runs(env, method):
     )
     assert np.all(np.isfinite(np.asarray(metrics.eval_return)))
     assert np.all(np.isfinite(np.asarray(metrics.model_error)))
+
+
+def test_or_needs_flat_observations():
+    with pytest.raises(ValueError, match="method 'or' models observations as states"):
+        make_train(envs.make("landmark_nav"), dataclasses.replace(TINY, method="or"))
