@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from embrl_jax import models
+from embrl_jax import linalg, models
 from embrl_jax.elbo import (
     gaussian_entropy,
     gaussian_expected_log_joint,
@@ -630,7 +630,7 @@ def regression_loss(dynamics: models.DynamicsParams, inputs: jax.Array, actions:
     count = jnp.maximum(jnp.sum(valid), 1)
     mse = jnp.sum(resid**2) / count / resid.shape[-1]
     chol = models.noise_chol(dynamics)
-    z = jax.scipy.linalg.solve_triangular(chol, jax.lax.stop_gradient(resid).reshape(-1, resid.shape[-1]).T, lower=True)
+    z = linalg.solve_lower(chol, jax.lax.stop_gradient(resid).reshape(-1, resid.shape[-1]).T)
     log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)))
     nll = 0.5 * (jnp.sum(z**2) / count + log_det * jnp.mean(valid))
     return mse + nll / resid.shape[-1]

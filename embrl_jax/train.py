@@ -217,8 +217,9 @@ def make_train(env, config: TrainConfig):
         key_model, key_policy, key_state = jax.random.split(key, 3)
         model_state = em.em_init(key_model, env, em_config, state_dim=model_dim)
         policy_state = ppo.ppo_init(key_policy, config.ppo, model_dim, env.action_dim)
-        example = episodes(jax.random.key(0), TrainState(model_state, policy_state, None, key, 0), 1, 0.0)
-        example = Stored(example.states[0], example.observations[0], example.actions[0], example.rewards[0])
+        # Only the trajectory's shapes are needed: trace one episode, do not run it.
+        shapes = jax.eval_shape(lambda: episodes(key, TrainState(model_state, policy_state, None, key, 0), 1, 0.0))
+        example = Stored(*(jnp.zeros(x.shape[1:], x.dtype) for x in shapes[:4]))
         buf = replay.buffer_init(example, config.buffer_capacity)
         return TrainState(model_state, policy_state, buf, key_state, jnp.zeros((), jnp.int32))
 
