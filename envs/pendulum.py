@@ -17,12 +17,17 @@ integrator's O(dt^4) error; tested). Then ``s' = f(s, a) + N(0, Q)``.
 Observation ``o = s + N(0, R)``, ``R = obs_noise * I = I``: one radian of
 noise, so the learner must filter. Reward ``r = cos(theta') - ctrl_cost a^2``
 (1 upright, -1 hanging). The pendulum starts near upright, ``s_0 ~ N(0,
-diag(0.2^2, 0.2^2))``; ``max_torque = 5`` N m exceeds ``m g l sin(theta)`` up
-to ``theta ~ 0.53`` rad, so a controller can recover from every likely start
-while random torques let it fall.
+diag(0.2^2, 0.2^2))``; ``max_torque = 10`` N m just exceeds ``m g l = 9.81``
+N m, so a controller can hold the pendulum at any angle and recover from
+every start while random torques let it fall. The torque is sized so that
+state estimation decides the return: a PD controller on the belief mean of an
+EKF or PF with the true model earns about 91 (of 100), the same controller on
+the raw observation about 19 (32 episodes, best of four gain pairs). With 5 N m
+the pendulum falls before a filter can locate it under R = I, and every
+method, the true model's filter included, scores near random.
 
 Constants (defaults): ``dt = 0.05`` s, ``horizon = 100`` (5 s), ``g = 9.81``,
-``m = 1`` kg, ``l = 1`` m, ``b = 0.1`` N m s/rad, ``max_torque = 5`` N m,
+``m = 1`` kg, ``l = 1`` m, ``b = 0.1`` N m s/rad, ``max_torque = 10`` N m,
 ``ctrl_cost = 0.01``, ``Q = 1e-3 I``, ``R = I``.
 """
 
@@ -48,7 +53,7 @@ class Pendulum(GaussianTask):
     mass: float = 1.0
     length: float = 1.0
     damping: float = 0.1
-    max_torque: float = 5.0
+    max_torque: float = 10.0
     ctrl_cost: float = 0.01
     init_std: float = 0.2
     substeps: int = 1
