@@ -75,6 +75,21 @@ class EMConfig:
       learning_rate: Adam step size for the dynamics. 1e-3: larger steps
         overshoot once Q_phi is small (Q is weighted by Q_phi^{-1}) and the
         gate then rejects them.
+      noise_learning_rate: Adam step size for ``chol_raw`` (log standard
+        deviations on its diagonal). 1e-3, as for the network. Measured on
+        diff_drive (32 random-action trajectories, 20 steps): 1e-2 left
+        EK-EMBRL's Q_phi where it was (it is set by the posterior's roughness,
+        see noise_offset, not by the step size) while TSR's reached the true
+        noise sooner; the results in the README use 1e-3.
+      weight_decay: decoupled (AdamW) weight decay on the dynamics network,
+        a MAP-EM regularizer. 0 (off). EM can overfit through the latent states:
+        the smoother follows the observations and the network fits those
+        states' transitions, so the ELBO rises past the true model's while the
+        error on true states grows. On diff_drive (32 random-action
+        trajectories, 20 steps) 3.0 cut EK-EMBRL's one-step error from 4.4e-3
+        to 4.3e-4 (TSR: 5.0e-5); on pendulum it changed P-EMBRL's little
+        (0.038 -> 0.039 after 10 steps). Off by default because the README's
+        training results were measured without it.
       max_grad_norm: global-norm gradient clipping (an early, poor posterior
         can produce huge transition residuals).
       hidden: hidden widths of the residual MLP.
@@ -122,6 +137,8 @@ class EMConfig:
     em_iterations: int = 3
     m_steps: int = 20
     learning_rate: float = 1e-3
+    noise_learning_rate: float = 1e-3
+    weight_decay: float = 0.0
     max_grad_norm: float = 10.0
     hidden: tuple[int, ...] = (64, 64)
     init_noise: float = 0.01
@@ -152,11 +169,13 @@ class EMConfig:
         for name in ("gate_steps", "gate_smoothing_steps"):
             if getattr(self, name) is not None:
                 _nonnegative_int(name, getattr(self, name))
-        for name in ("learning_rate", "max_grad_norm", "init_noise", "min_noise", "reward_learning_rate"):
+        for name in ("learning_rate", "noise_learning_rate", "max_grad_norm", "init_noise", "min_noise", "reward_learning_rate"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EMConfig.{name} must be positive, got {getattr(self, name)!r}")
         if not 0.0 < self.ess_threshold <= 1.0:
             raise ValueError(f"EMConfig.ess_threshold must be in (0, 1], got {self.ess_threshold!r}")
+        if self.weight_decay < 0:
+            raise ValueError(f"EMConfig.weight_decay must be >= 0, got {self.weight_decay!r}")
         if self.noise_offset < 0:
             raise ValueError(f"EMConfig.noise_offset must be >= 0, got {self.noise_offset!r}")
         if self.noise_scale < 1:
@@ -218,8 +237,20 @@ class Batch(NamedTuple):
     rewards: jax.Array  # (B, T)
 
 
-def _dynamics_optimizer(config: EMConfig, learning_rate: float) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(learning_rate))
+def _dynamics_optimizer(config: EMConfig) -> optax.GradientTransformation:
+    """Clipped Adam, with its own step size for the noise factor ``chol_raw``."""
+
+    def labels(params: models.DynamicsParams) -> models.DynamicsParams:
+        return models.DynamicsParams(jax.tree_util.tree_map(lambda _: "net", params.net), "noise")
+
+    adam = optax.multi_transform(
+        {
+            "net": optax.adamw(config.learning_rate, weight_decay=config.weight_decay),
+            "noise": optax.adam(config.noise_learning_rate),
+        },
+        labels,
+    )
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
 
 
 def em_init(key: jax.Array, env, config: EMConfig, state_dim: int | None = None) -> EMState:
@@ -239,7 +270,7 @@ def em_init(key: jax.Array, env, config: EMConfig, state_dim: int | None = None)
     dim = env.state_dim if state_dim is None else state_dim
     dynamics = models.init_dynamics(key_dyn, dim, env.action_dim, config.hidden, config.init_noise)
     reward = models.init_reward(key_rew, dim, env.action_dim, config.hidden)
-    opt = _dynamics_optimizer(config, config.learning_rate)
+    opt = _dynamics_optimizer(config)
     rew_opt = optax.adam(config.reward_learning_rate)
     return EMState(
         dynamics, opt.init(dynamics), reward, rew_opt.init(reward), jnp.zeros((), jnp.int32), jnp.ones((), dynamics.chol_raw.dtype)
@@ -430,7 +461,7 @@ def model_learning_step(
         raise ValueError("EMConfig.prior_steps > 0 needs a prior_ssm")
     obs_log_prob = getattr(env, "observation_log_prob", None)
     num_traj, horizon = actions.shape[0], actions.shape[1]
-    optimizer = _dynamics_optimizer(config, config.learning_rate)
+    optimizer = _dynamics_optimizer(config)
     gate_on = jnp.logical_and(config.gate_updates, _active_until(config.gate_steps, state.step))
     select = jnp.logical_and(config.gate_smoothing, _active_until(config.gate_smoothing_steps, state.step))
     key_em, key_reward = jax.random.split(key)
@@ -662,7 +693,7 @@ def regression_step(
     Returns:
       ``(EMState, EMInfo)`` (ELBO fields are 0).
     """
-    optimizer = _dynamics_optimizer(config, config.learning_rate)
+    optimizer = _dynamics_optimizer(config)
     loss_fn = lambda d: regression_loss(_floored(d, config.min_noise), inputs, actions)
 
     def _step(carry, _):

@@ -52,6 +52,10 @@ def test_config_validation_names_the_field():
         em.EMConfig(num_particles=0)
     with pytest.raises(ValueError, match="EMConfig.learning_rate must be positive"):
         em.EMConfig(learning_rate=-1.0)
+    with pytest.raises(ValueError, match="EMConfig.noise_learning_rate must be positive"):
+        em.EMConfig(noise_learning_rate=0.0)
+    with pytest.raises(ValueError, match="EMConfig.weight_decay must be >= 0"):
+        em.EMConfig(weight_decay=-0.1)
     with pytest.raises(ValueError, match="EMConfig.ess_threshold must be in"):
         em.EMConfig(ess_threshold=1.5)
     with pytest.raises(ValueError, match="EMConfig.gate_steps must be a non-negative int"):
@@ -139,7 +143,9 @@ def test_gating_off_is_plain_em():
     )
     state = em.em_init(jax.random.key(0), env, config)
     new_state, info = jax.jit(lambda s: em.model_learning_step(jax.random.key(1), s, batch, env, config))(state)
-    # Plain EM written out: EKS with Q_hat, then Adam steps on -Q per time step.
+    # Plain EM written out: EKS with Q_hat, then Adam steps on -Q per time step
+    # (one Adam for all parameters: with equal step sizes and no weight decay the
+    # library's per-group Adam is the same elementwise update).
     optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate))
     horizon = batch.actions.shape[1]
 
@@ -158,7 +164,8 @@ def test_gating_off_is_plain_em():
         updates, opt_state = optimizer.update(jax.grad(loss)(p), opt_state, p)
         return optax.apply_updates(p, updates), opt_state
 
-    params, opt_state = state.dynamics, state.opt_state
+    params = state.dynamics
+    opt_state = optimizer.init(params)
     for _ in range(config.em_iterations):
         post = posterior(params)
         for _ in range(config.m_steps):

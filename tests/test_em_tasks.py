@@ -68,10 +68,36 @@ def test_p_embrl_model_beats_observation_regression_on_pendulum(pendulum):
             assert float(jnp.mean(infos.accept_rate)) > 0.5
             assert np.all(np.asarray(infos.elbo_after) > np.asarray(infos.elbo_before)[0])
     # Observed with R = I, OR's regression on noisy inputs is badly attenuated
-    # (measured 0.23); P-EMBRL, inferring states, gets within a small factor of
-    # TSR, which sees the true states (measured 0.0165 vs 0.0074 after 10 steps).
+    # (measured 0.270); P-EMBRL, inferring states, gets within 2x of TSR, which
+    # sees the true states (measured 0.038 vs 0.026 after 10 steps).
     assert errors["pf"] < 0.2 * errors["or"], errors
-    assert errors["pf"] < 3.5 * errors["tsr"], errors
+    assert errors["pf"] < 2.0 * errors["tsr"], errors
+
+
+def _random_actions(key, obs, t):
+    del obs, t
+    return jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0)
+
+
+def test_ek_embrl_model_beats_observation_regression_on_diff_drive():
+    env = envs.make("diff_drive")
+    split = lambda seed: jax.random.split(jax.random.key(seed), 32)
+    sample = jax.jit(jax.vmap(lambda k: rollout(k, env, _random_actions)))
+    train, test = sample(split(0)), sample(split(99))
+    clean = jax.vmap(jax.vmap(env.true_ssm().transition_fn))(test.states[:, :-1], test.actions)
+    # Weight decay 3: without it EM overfits 32 trajectories through the latent
+    # states (its ELBO passes the true model's while the error on true states
+    # grows; see EMConfig.weight_decay) and ends near 4e-3.
+    config = em.EMConfig(estimator="ekf", gate_tolerance=1.0, weight_decay=3.0)
+    errors = {}
+    for method in ("ekf", "or", "tsr"):
+        state, infos = _learn(method, env, train, config, steps=20)
+        errors[method] = float(em.one_step_error(state.dynamics, test.states, test.actions, clean))
+        assert np.all(np.isfinite(np.asarray(infos.m_loss)))
+    # Measured 4.3e-4 (EK-EMBRL), 2.3e-2 (OR), 5.0e-5 (TSR). The paper's claim
+    # of TSR-like models is not met here: EM stays about 9x above TSR.
+    assert errors["ekf"] < 0.05 * errors["or"], errors
+    assert errors["ekf"] < 12.0 * errors["tsr"], errors
 
 
 def test_prior_assisted_e_steps_on_occluded_cartpole():
