@@ -16,6 +16,12 @@ continues bit-for-bit like an uninterrupted one (``train.chunk`` after
 >>> back = checkpoint.restore(d, tree)
 >>> bool(jnp.all(back["w"] == 1.0)), jax.random.key_data(back["key"]).tolist()
 (True, [0, 0])
+>>> _ = checkpoint.save(d, 4, tree); checkpoint.prune(d, keep=1), checkpoint.steps(d)
+([3], [4])
+
+Arrays keep their sharding: ``restore`` places each array like the
+corresponding leaf of ``like`` (e.g. a seed-sharded state), and on several
+hosts every process calls ``save`` and ``restore`` on a folder they all see.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import gc
 import os
 import re
+import shutil
 import warnings
 
 import jax
@@ -55,7 +62,7 @@ def steps(directory: str) -> list[int]:
     found = []
     for name in os.listdir(directory):
         match = _STEP.match(name)
-        if match and os.path.exists(os.path.join(directory, name, "commit_success.txt")):
+        if match and _is_complete(os.path.join(directory, name)):
             found.append(int(match.group(1)))
     return sorted(found)
 
@@ -66,27 +73,110 @@ def latest_step(directory: str) -> int | None:
     return found[-1] if found else None
 
 
-def save(directory: str, step: int, state) -> str:
+def _is_complete(path: str) -> bool:
+    return os.path.exists(os.path.join(path, "commit_success.txt"))
+
+
+def _sync(name: str) -> None:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def save(directory: str, step: int, state, overwrite: bool = False) -> str:
     """Writes ``state`` as the checkpoint of ``step``; returns its folder.
+
+    An incomplete folder for ``step`` (left by a save that was killed) is
+    replaced; a complete one only with ``overwrite``.
 
     Args:
       directory: the checkpoint folder (created if needed).
       step: a non-negative int (e.g. completed outer steps).
       state: any pytree of arrays (a ``TrainState``).
+      overwrite: replace a complete checkpoint of the same step.
 
     Raises:
-      CheckpointError: if ``step`` is negative or already saved.
+      CheckpointError: if ``step`` is negative, or already saved and not
+        ``overwrite``.
     """
     if int(step) < 0:
         raise CheckpointError(f"checkpoint step must be >= 0, got {step}")
     path = _step_dir(directory, step)
+    _sync(f"embrl_jax.checkpoint.save:{path}")  # on several hosts, all decide on the same folder state
     if os.path.exists(path):
-        raise CheckpointError(f"a checkpoint for step {step} already exists in {directory}")
+        if _is_complete(path) and not overwrite:
+            raise CheckpointError(f"a checkpoint for step {step} already exists in {directory}")
+        if jax.process_index() == 0:
+            shutil.rmtree(path)
+        _sync(f"embrl_jax.checkpoint.replace:{path}")
     os.makedirs(os.path.abspath(directory), exist_ok=True)
     checkpointer = ocp.StandardCheckpointer()
     checkpointer.save(path, _to_storable(state))
     checkpointer.wait_until_finished()
     return path
+
+
+def prune(directory: str, keep: int) -> list[int]:
+    """Deletes all but the newest ``keep`` complete checkpoints; returns the deleted steps.
+
+    On several hosts, call it from one process only.
+
+    Args:
+      directory: the checkpoint folder.
+      keep: how many to keep (>= 1).
+
+    Raises:
+      CheckpointError: if ``keep < 1``.
+    """
+    if int(keep) < 1:
+        raise CheckpointError(f"keep must be >= 1, got {keep}")
+    old = steps(directory)[: -int(keep)]
+    for step in old:
+        shutil.rmtree(_step_dir(directory, step))
+    return old
+
+
+def _first_line(err: Exception) -> str:
+    """``Type: message`` of an exception on one line (orbax's messages run to pages)."""
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    text = lines[0] if lines else ""
+    if len(text) > 300:
+        text = text[:297] + "..."
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+def _check_metadata(path: str, step: int, directory: str, target) -> None:
+    """Compares the stored arrays' names, shapes and dtypes with ``target`` before reading any data.
+
+    A mismatch found here never reaches orbax's restore, whose failure leaves reads in flight.
+    """
+    try:
+        meta = ocp.StandardCheckpointer().metadata(path)
+        tree = getattr(meta, "item_metadata", meta)
+        tree = getattr(tree, "tree", tree)
+    except Exception as err:  # an unreadable metadata file
+        raise CheckpointError(f"cannot read the checkpoint of step {step} in {directory}: {_first_line(err)}") from None
+    if tree is None:  # orbax reports unreadable array metadata (a corrupt data file) as no metadata
+        raise CheckpointError(f"the checkpoint of step {step} in {directory} is corrupt: its arrays cannot be read")
+    stored = ocp.tree.to_flat_dict(tree)
+    expected = ocp.tree.to_flat_dict(target)
+    name = lambda key: ".".join(str(k) for k in key)
+    missing, extra = sorted(set(expected) - set(stored)), sorted(set(stored) - set(expected))
+    if missing or extra:
+        what = f"lacks {name(missing[0])}" if missing else f"has an unexpected array {name(extra[0])}"
+        raise CheckpointError(
+            f"checkpoint of step {step} in {directory} has a different structure than the expected state: it {what}"
+        )
+    for key, want in expected.items():
+        got = stored[key]
+        got_shape, want_shape = tuple(getattr(got, "shape", ())), tuple(np.shape(want))
+        got_dtype, want_dtype = getattr(got, "dtype", None), np.dtype(want.dtype)
+        if got_shape != want_shape or (got_dtype is not None and np.dtype(got_dtype) != want_dtype):
+            raise CheckpointError(
+                f"checkpoint of step {step} in {directory} does not match the expected state: {name(key)} is "
+                f"{got_shape} {got_dtype} where {want_shape} {want_dtype} was expected"
+            )
 
 
 def restore(directory: str, like, step: int | None = None):
@@ -109,14 +199,15 @@ def restore(directory: str, like, step: int | None = None):
     if step is None:
         raise CheckpointError(f"no checkpoint found in {directory}")
     path = _step_dir(directory, step)
-    if not os.path.exists(os.path.join(path, "commit_success.txt")):
+    if not _is_complete(path):
         raise CheckpointError(f"no complete checkpoint for step {step} in {directory}")
     target = _to_storable(like)
+    _check_metadata(path, step, directory, target)
     failure = None
     try:
         restored = ocp.StandardCheckpointer().restore(path, target)
     except Exception as err:  # orbax raises many types for a bad or mismatched file
-        failure = f"cannot restore the checkpoint of step {step} in {directory}: {err}"
+        failure = f"cannot restore the checkpoint of step {step} in {directory}: {_first_line(err)}"
     if failure is not None:
         # A failed restore leaves orbax coroutines unawaited; collect them now, quietly,
         # rather than have their warnings surface at some later, unrelated point.

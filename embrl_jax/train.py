@@ -279,6 +279,26 @@ def make_train(env, config: TrainConfig):
     def train(key: jax.Array) -> tuple[TrainState, Metrics]:
         return chunk(init(key), config.num_outer_steps)
 
+    def evaluate(key: jax.Array, state: TrainState, num_episodes: int) -> tuple[jax.Array, jax.Array]:
+        """Deterministic episodes of ``state``'s policy on the true system, through its filter.
+
+        Args:
+          key: PRNG key.
+          state: a ``TrainState`` (e.g. restored from a checkpoint).
+          num_episodes: episodes to run (static).
+
+        Returns:
+          ``(returns, estimation_error)``: the episode returns ``(num_episodes,)``
+          and the mean squared error of the belief mean against the true state
+          ``()`` (NaN for OR on a task whose observations are not states).
+        """
+        evals = episodes(key, state, num_episodes, 0.0)
+        returns = jnp.sum(evals.rewards, axis=-1)
+        if config.method == "or" and env.obs_dim != env.state_dim:
+            return returns, jnp.asarray(jnp.nan, returns.dtype)
+        return returns, jnp.mean((evals.beliefs - evals.states) ** 2)
+
+    train.evaluate = evaluate
     train.init = init
     train.chunk = chunk
     return train

@@ -1,4 +1,8 @@
-"""Orbax checkpoints: exact continuation, and clear errors for missing, corrupt or mismatched ones."""
+"""Orbax checkpoints: exact continuation, pruning, and clear errors for missing or mismatched ones.
+
+Corrupt checkpoints are exercised through the command (tests/test_cli.py), in a subprocess:
+orbax leaves reads in flight when it fails on one.
+"""
 
 import jax
 import numpy as np
@@ -32,9 +36,6 @@ def test_restored_run_continues_exactly(tmp_path, setup):
 
 
 def test_missing_and_duplicate_checkpoints_are_clear_errors(tmp_path, setup):
-    # Mismatched and corrupt checkpoints also raise CheckpointError, but orbax's
-    # failed restore leaves coroutines and a closed event loop behind that pytest
-    # reports as unraisable exceptions, so those paths are not exercised here.
     _, train, _ = setup
     state = train.init(jax.random.key(0))
     with pytest.raises(checkpoint.CheckpointError, match="no checkpoint found"):
@@ -45,3 +46,34 @@ def test_missing_and_duplicate_checkpoints_are_clear_errors(tmp_path, setup):
     with pytest.raises(checkpoint.CheckpointError, match="no complete checkpoint for step 7"):
         checkpoint.restore(tmp_path, state, step=7)
     assert checkpoint.steps(tmp_path) == [0]
+
+
+def test_mismatched_checkpoint_is_caught_from_metadata(tmp_path, setup):
+    # The comparison with the stored metadata happens before orbax reads any
+    # array, so the failure leaves nothing in flight and runs in-process.
+    import dataclasses
+
+    env, train, _ = setup
+    checkpoint.save(tmp_path, 1, train.init(jax.random.key(0)))
+    wider = make_train(env, dataclasses.replace(TINY, em=dataclasses.replace(TINY.em, hidden=(16, 8))))
+    with pytest.raises(checkpoint.CheckpointError, match=r"Dense_0.bias is \(8,\) float32 where \(16,\) float32"):
+        checkpoint.restore(tmp_path, wider.init(jax.random.key(0)))
+    deeper = make_train(env, dataclasses.replace(TINY, em=dataclasses.replace(TINY.em, hidden=(8, 8, 8))))
+    with pytest.raises(checkpoint.CheckpointError, match="different structure than the expected state: it lacks"):
+        checkpoint.restore(tmp_path, deeper.init(jax.random.key(0)))
+
+
+def test_prune_overwrite_and_interrupted_saves(tmp_path):
+    tree = {"w": jax.numpy.arange(3.0)}
+    for step in range(4):
+        checkpoint.save(tmp_path, step, tree)
+    assert checkpoint.prune(tmp_path, keep=2) == [0, 1]
+    assert checkpoint.steps(tmp_path) == [2, 3]
+    checkpoint.save(tmp_path, 3, {"w": jax.numpy.ones(3)}, overwrite=True)
+    np.testing.assert_array_equal(checkpoint.restore(tmp_path, tree)["w"], np.ones(3))
+    (tmp_path / "step_3" / "commit_success.txt").unlink()  # as if the save had been killed
+    assert checkpoint.latest_step(tmp_path) == 2
+    checkpoint.save(tmp_path, 3, tree)  # the incomplete folder is replaced without overwrite
+    assert checkpoint.steps(tmp_path) == [2, 3]
+    with pytest.raises(checkpoint.CheckpointError, match="keep must be >= 1"):
+        checkpoint.prune(tmp_path, keep=0)
