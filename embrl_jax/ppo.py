@@ -37,7 +37,7 @@ Choices (ours; the paper publishes no PPO details):
   the environment, so the likelihood-ratio gradient is exact (no tanh Jacobian
   to correct). The deterministic action is the clipped mean.
 * **Networks.** Separate policy and value MLPs with ``tanh`` hidden layers
-  (default 2 x 64), orthogonal initialization (gain sqrt 2 on hidden layers,
+  (default 2 x 64), orthogonal initialization (``orthogonal_init``; gain sqrt 2 on hidden layers,
   0.01 on the policy mean head so the initial policy is nearly centered, 1 on
   the value head) and zero biases. The architecture is read back from the
   parameter shapes, so ``policy_action`` and ``evaluate`` need no config.
@@ -331,8 +331,48 @@ class PPOConfig:
 # ---------------------------------------------------------------------------
 
 
+def orthogonal_init(scale: float = 1.0):
+    """Orthogonal initializer for 2-D kernels, by Gram-Schmidt instead of LAPACK QR.
+
+    Draws the same normal ``(max(n, m), min(n, m))`` matrix as
+    ``flax.linen.initializers.orthogonal`` and returns the ``Q`` of its QR
+    decomposition with a positive diagonal ``R`` (what flax returns after its
+    sign correction), transposed when the kernel is wide, times ``scale``.
+    Classical Gram-Schmidt with one re-orthogonalization pass, in plain jnp:
+    flax's version calls LAPACK's ``orgqr``, whose batched kernel (the seeds
+    of a vmapped ``train``) splits its batch over XLA's intra-op thread pool
+    and waits for the parts; two such kernels running at once on a 2-core CPU
+    held both pool threads and the run never finished.
+
+    >>> import jax, jax.numpy as jnp
+    >>> w = orthogonal_init(2.0)(jax.random.key(0), (3, 5))
+    >>> bool(jnp.allclose(w @ w.T, 4.0 * jnp.eye(3), atol=1e-5))
+    True
+    """
+
+    def init(key: jax.Array, shape, dtype=jnp.float32) -> jax.Array:
+        if len(shape) != 2:
+            raise ValueError(f"orthogonal_init needs a 2-D kernel shape, got {shape}")
+        rows, cols = shape
+        tall = (rows, cols) if rows >= cols else (cols, rows)
+        a = jax.random.normal(key, tall, dtype)
+
+        def _column(q, j):
+            """Orthonormalizes column j against the columns already in q (zeros beyond j)."""
+            v = a[:, j]
+            for _ in range(2):
+                v = v - q @ (q.T @ v)
+            return q.at[:, j].set(v / jnp.linalg.norm(v)), None
+
+        q, _ = jax.lax.scan(_column, jnp.zeros(tall, dtype), jnp.arange(tall[1]))
+        q = q if rows >= cols else q.T
+        return scale * q
+
+    return init
+
+
 def _dense(features: int, scale: float, name: str) -> nn.Dense:
-    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(scale), bias_init=nn.initializers.zeros, name=name)
+    return nn.Dense(features, kernel_init=orthogonal_init(scale), bias_init=nn.initializers.zeros, name=name)
 
 
 class GaussianPolicy(nn.Module):

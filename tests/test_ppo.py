@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -477,3 +478,18 @@ def test_ppo_learns_pendulum_balancing_with_warm_start():
     first_returns = np.asarray(info1.episode_return)
     second_returns = np.asarray(info2.episode_return)
     assert np.nanmean(second_returns[:5]) > np.nanmean(first_returns[:5]) + 20.0, (first_returns, second_returns)
+
+
+@pytest.mark.parametrize("shape", [(2, 64), (64, 64), (64, 1), (5, 3)])
+def test_orthogonal_init_matches_flax_without_lapack(shape):
+    # Same draw and sign convention as flax's initializer, computed without the
+    # LAPACK QR whose batched kernel starved XLA's 2-thread pool under vmap.
+    from flax import linen as nn
+
+    key = jax.random.key(3)
+    ours = ppo.orthogonal_init(1.4)(key, shape)
+    np.testing.assert_allclose(ours, nn.initializers.orthogonal(1.4)(key, shape), atol=1e-5)
+    init = jax.vmap(lambda k: ppo.ppo_init(k, ppo.PPOConfig(), 3, 1))
+    jaxpr = str(jax.make_jaxpr(init)(jax.random.split(key, 2)))
+    primitives = set(re.findall(r"= (\w+)\[", jaxpr)) | set(re.findall(r"= (\w+) ", jaxpr))
+    assert not primitives & {"qr", "geqrf", "householder_product"}, primitives
