@@ -86,7 +86,7 @@ class EMConfig:
         the smoother follows the observations and the network fits those
         states' transitions, so the ELBO rises past the true model's while the
         error on true states grows. On diff_drive (32 random-action
-        trajectories, 20 steps) 3.0 cut EK-EMBRL's one-step error from 4.4e-3
+        trajectories, 20 steps) 3.0 cut EK-EMBRL's one-step error from about 4e-3
         to 4.3e-4 (TSR: 5.0e-5); on pendulum it changed P-EMBRL's little
         (0.038 -> 0.039 after 10 steps). Off by default because the README's
         training results were measured without it.
