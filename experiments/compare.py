@@ -19,19 +19,17 @@ import time
 
 import jax
 import numpy as np
-from scipy import stats
 
 import envs
 from benchmarks._util import machine
+from embrl_jax._runs import mean_interval
 from embrl_jax.train import TrainConfig, make_train, random_return
 
 
 def interval(values):
-    values = np.asarray(values, np.float64)
-    if len(values) < 2:
-        return float(values.mean()), float("nan")
-    half = stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values))
-    return float(values.mean()), float(half)
+    """Mean and 95% Student-t half-width over seeds (NaN half-width for one seed)."""
+    mean, half = mean_interval(values)
+    return float(mean), float(half) if len(values) > 1 else float("nan")
 
 
 def main():
