@@ -88,8 +88,10 @@ class EMConfig:
         error on true states grows. On diff_drive (32 random-action
         trajectories, 20 steps) 3.0 cut EK-EMBRL's one-step error from about 4e-3
         to 4.3e-4 (TSR: 5.0e-5); on pendulum it changed P-EMBRL's little
-        (0.038 -> 0.039 after 10 steps). Off by default because the README's
-        training results were measured without it.
+        (0.038 -> 0.039 after 10 steps). Off here, so that this module's EM is
+        the paper's maximum-likelihood EM; ``TrainConfig`` turns it on (3.0)
+        for every method, which took EK-EMBRL on diff_drive from 0.42 to 0.91
+        of TSR's return (README).
       max_grad_norm: global-norm gradient clipping (an early, poor posterior
         can produce huge transition residuals).
       hidden: hidden widths of the residual MLP.
@@ -109,7 +111,12 @@ class EMConfig:
         pendulum, Q* ~ 0.93 Q_hat + 0.07 Q_true per EM iteration), so a fixed
         offset d settles Q_phi near Q_true + 13 d. 1e-3 decaying by 0.9: about
         the tasks' transition noise at first, negligible after ~40 steps.
-      noise_scale, noise_scale_decay: the annealed scale.
+      noise_scale, noise_scale_decay: the annealed scale. It can diverge:
+        since the M-step's Q_phi follows the Q_hat the E-step smoothed with
+        (see noise_offset), a scale much above 1 multiplies Q_phi anew each
+        EM iteration. On diff_drive (EK-EMBRL, 32 trajectories in one
+        batch, weight decay 3) scale 4 drove Q_phi from 1e-2 to 0.14 in 40
+        steps; the offset form does not compound.
       gate_updates: evidence-gated optimization on/off (off: plain EM).
       gate_tolerance: eps, in nats per trajectory (Monte Carlo Q is noisy).
       gate_steps: gate only during the first K model-learning steps (None:

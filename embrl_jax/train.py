@@ -64,10 +64,15 @@ class TrainConfig:
     exploration_cov: float = 0.2
     eval_episodes: int = 8
     execution_particles: int = 256
-    # EM defaults, except a gate tolerance of 1 nat per trajectory: Adam's
-    # steps oscillate by about that much near a fit, and a strict gate would
-    # reject them and stall learning (paper §V-B suggests such a tolerance).
-    em: em.EMConfig = dataclasses.field(default_factory=lambda: em.EMConfig(gate_tolerance=1.0))
+    # EM defaults, except:
+    # - a gate tolerance of 1 nat per trajectory: Adam's steps oscillate by
+    #   about that much near a fit, and a strict gate would reject them and
+    #   stall learning (paper §V-B suggests such a tolerance);
+    # - weight decay 3 on the dynamics network (all methods, so the model class
+    #   and optimizer stay the same): without it EK-EMBRL on diff_drive
+    #   overfits the smoothed states and 2 of 5 seeds never left the random
+    #   policy's return (see EMConfig.weight_decay and the README's results).
+    em: em.EMConfig = dataclasses.field(default_factory=lambda: em.EMConfig(gate_tolerance=1.0, weight_decay=3.0))
     # 20 PPO updates (82k model steps) per outer step, warm-started: 10 outer
     # steps give PPO about as many updates as it needs on the true pendulum.
     ppo: ppo.PPOConfig = dataclasses.field(default_factory=lambda: ppo.PPOConfig(num_updates=20))

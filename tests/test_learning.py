@@ -40,12 +40,12 @@ def _late(curve):
 
 
 def test_p_embrl_learns_to_balance_through_its_filter(curves):
-    # Measured: -37.8, 70.8, 68.2, 84.2, 77.8 over the 5 outer steps (late mean
-    # 81.0) against random 12.0. The bar is half way from random to the
+    # Measured: 23.0, 76.9, 80.9, 80.0, 78.9 over the 5 outer steps (late mean
+    # 79.5) against random 12.0. The bar is half way from random to the
     # true-model filter's PD controller.
     assert _late(curves["p-embrl"]) > curves["random"] + 0.5 * (89.0 - curves["random"]), curves
 
 
 def test_p_embrl_clearly_beats_observation_regression(curves):
-    # Measured: OR 18.0, -29.7, -47.1, -55.2, -49.3 (late mean -52.3).
+    # Measured: OR -36.5, -8.0, -17.8, -5.3, -8.4 (late mean -6.9).
     assert _late(curves["p-embrl"]) > _late(curves["or"]) + 40.0, curves
