@@ -1,11 +1,13 @@
 """Wall time of whole training runs, seed scaling, and PPO throughput inside the learned model.
 
-    python -m benchmarks.train [--method p-embrl] [--env pendulum] [--seeds 8] [--repeats 1]
+    python -m benchmarks.train [--method p-embrl] [--env pendulum] [--seeds 8] [--repeats 1] [--parts-only]
 
 Times ``jax.jit(jax.vmap(make_train(env, config)))`` with the default
 ``TrainConfig`` for 1 seed and for ``--seeds`` seeds (compile time apart), and
 one ``ppo_train`` call of the default PPO settings in a learned-model MDP
-(environment steps per second).
+(environment steps per second). First, the same seed scaling for the two
+parts a run spends its time in: one model-learning step and one ``ppo_train``
+call, each vmapped over 1 and ``--seeds`` seeds.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import argparse
 import time
 
 import jax
+import jax.numpy as jnp
 
 import envs
 from benchmarks._util import block, compile_seconds, interleaved_medians, machine
@@ -41,17 +44,66 @@ def ppo_throughput(env, config, repeats):
     return compile_s, config.ppo.total_steps / seconds
 
 
+def part_scaling(env, config, seeds, repeats):
+    """Seconds of one model-learning step and one ``ppo_train`` call, vmapped over 1 and ``seeds`` seeds.
+
+    The model step runs on a batch of random-action trajectories; the PPO call
+    in the MDP of a freshly initialized model. Returns ``{part: (t_plain, t1,
+    tn)}``: one seed without vmap, one seed under vmap, ``seeds`` seeds under
+    vmap.
+    """
+    from embrl_jax.task import rollout
+
+    low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
+    policy = lambda k, o, t: jax.random.uniform(k, low.shape, minval=low, maxval=high)
+    data = jax.vmap(lambda k: rollout(k, env, policy))(jax.random.split(jax.random.key(4), config.batch_size))
+    batch = em.Batch(data.observations, data.actions, data.rewards)
+    em_config = config.em_config
+
+    def model_step(key):
+        state = em.em_init(key, env, em_config)
+        return em.model_learning_step(jax.random.fold_in(key, 1), state, batch, env, em_config)
+
+    def ppo_call(key):
+        model = em.em_init(key, env, em_config)
+        mdp = ppo.mdp_from_ssm(models.dynamics_ssm(model.dynamics, env), env.reward, env.horizon, env.action_low, env.action_high)
+        return ppo.ppo_train(jax.random.fold_in(key, 1), ppo.ppo_init(key, config.ppo, env.state_dim, env.action_dim), mdp, config.ppo)
+
+    out = {}
+    for name, fn in (("model-learning step", model_step), ("ppo_train call", ppo_call)):
+        # Unvmapped, a gated M-step or EM iteration that lax.cond skips costs
+        # nothing; under vmap every seed runs every step (cond becomes select).
+        timed = {"plain": (jax.jit(fn), jax.random.key(0))}
+        for n in (1, seeds):
+            timed[n] = (jax.jit(jax.vmap(fn)), jax.random.split(jax.random.key(0), n))
+        calls = {}
+        for n, (jitted, arg) in timed.items():
+            _, compiled = compile_seconds(jitted, arg)
+            block(compiled(arg))
+            calls[n] = lambda c=compiled, a=arg: c(a)
+        medians = interleaved_medians(calls, repeats)
+        out[name] = (medians["plain"], medians[1], medians[seeds])
+    return out
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--method", default="p-embrl")
     parser.add_argument("--env", default="pendulum")
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--parts-only", action="store_true", help="only the per-part seed scaling (minutes, not an hour)")
     args = parser.parse_args()
     env = envs.make(args.env)
     config = TrainConfig(method=args.method)
     print(f"machine: {machine()}; {args.method} on {args.env}, {config.num_outer_steps} outer steps\n")
-    print("| what | compile (s) | run (s) |")
+    print("| part | 1 seed, no vmap (s) | 1 seed, vmap (s) | %d seeds, vmap (s) | ratio to 1 seed, vmap |" % args.seeds)
+    print("|---|---|---|---|---|", flush=True)
+    for name, (t0, t1, tn) in part_scaling(env, config, args.seeds, max(args.repeats, 3)).items():
+        print(f"| one {name} | {t0:.3f} | {t1:.3f} | {tn:.3f} | {tn / t1:.2f}x |", flush=True)
+    if args.parts_only:
+        return
+    print("\n| what | compile (s) | run (s) |")
     print("|---|---|---|", flush=True)
     cp, sps = ppo_throughput(env, config, max(args.repeats, 3))
     print(f"| one ppo_train call ({config.ppo.total_steps} model steps) | {cp:.1f} | {sps:,.0f} steps/s |", flush=True)
