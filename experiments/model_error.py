@@ -30,6 +30,10 @@ What we measured on diff_drive (2 CPU cores; 32 trajectories, batches of 16,
 - ``--method oracle --weight-decay 3 --steps 30``: 2.1e-5, TSR's level: the
   M-step is not what limits EK-EMBRL, its own posteriors are.
 - ``--batch 32 --steps 150``: best 1.4e-4 near step 100, then rising again.
+- ``--trajectories 96 --steps 60``: the same plateau, 2.6e-4 (TSR 4.0e-5);
+  with ``--weight-decay 0`` 1.4e-3, training log-likelihood -47.03 against
+  the true model's -47.08 but held-out -52.37 against -47.38: three times the
+  data does not stop the overfitting.
 - Without effect on the ~2.5e-4 plateau: 10 EM iterations per batch, 100
   M-steps per iteration, learning rate 3e-4 or 3e-3, hidden (32, 32), weight
   decay 10, starting Q_phi at the true noise. Worse: a fixed noise offset
