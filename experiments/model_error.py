@@ -108,9 +108,17 @@ def main():
     parser.add_argument("--weight-decay", type=float, default=3.0)
     parser.add_argument("--every", type=int, default=5)
     args = parser.parse_args()
+    for name in ("steps", "trajectories", "every"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.weight_decay < 0:
+        parser.error(f"--weight-decay must be >= 0, got {args.weight_decay}")
     if not 0 < args.batch <= args.trajectories:
         parser.error(f"--batch must be in [1, --trajectories = {args.trajectories}], got {args.batch}")
-    env = envs.make(args.env)
+    try:
+        env = envs.make(args.env)
+    except ValueError as error:
+        parser.error(str(error))
     if args.method == "or" and env.obs_dim != env.state_dim:
         parser.error(f"--method or needs observations the size of the state; {args.env}'s are not")
     estimator = "pf" if args.method == "p-embrl" else "ekf"
