@@ -13,7 +13,6 @@ call, each vmapped over 1 and ``--seeds`` seeds.
 from __future__ import annotations
 
 import argparse
-import time
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +20,7 @@ import jax.numpy as jnp
 import envs
 from benchmarks._util import block, compile_seconds, interleaved_medians, machine
 from embrl_jax import em, models, ppo
+from embrl_jax.task import rollout
 from embrl_jax.train import TrainConfig, make_train
 
 
@@ -45,15 +45,13 @@ def ppo_throughput(env, config, repeats):
 
 
 def part_scaling(env, config, seeds, repeats):
-    """Seconds of one model-learning step and one ``ppo_train`` call, vmapped over 1 and ``seeds`` seeds.
+    """Seconds of one model-learning step and one ``ppo_train`` call, plain and vmapped over 1 and ``seeds`` seeds.
 
     The model step runs on a batch of random-action trajectories; the PPO call
     in the MDP of a freshly initialized model. Returns ``{part: (t_plain, t1,
     tn)}``: one seed without vmap, one seed under vmap, ``seeds`` seeds under
     vmap.
     """
-    from embrl_jax.task import rollout
-
     low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
     policy = lambda k, o, t: jax.random.uniform(k, low.shape, minval=low, maxval=high)
     data = jax.vmap(lambda k: rollout(k, env, policy))(jax.random.split(jax.random.key(4), config.batch_size))
@@ -94,6 +92,8 @@ def main():
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--parts-only", action="store_true", help="only the per-part seed scaling (minutes, not an hour)")
     args = parser.parse_args()
+    if args.seeds < 1 or args.repeats < 1:
+        parser.error(f"--seeds and --repeats must be >= 1, got {args.seeds} and {args.repeats}")
     env = envs.make(args.env)
     config = TrainConfig(method=args.method)
     print(f"machine: {machine()}; {args.method} on {args.env}, {config.num_outer_steps} outer steps\n")
