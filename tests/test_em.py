@@ -10,7 +10,6 @@ import pytest
 
 from embrl_jax import em, models
 from embrl_jax.filters.kalman import extended_kalman_filter, extended_kalman_smoother
-from embrl_jax.ssm import GaussianSSM
 from tests import reference
 
 ROT = 0.3
@@ -176,7 +175,6 @@ def test_gating_off_is_plain_em():
 
 
 def test_gated_smoothing_prefers_filter_when_smoother_is_worse():
-    env = _env(LINEAR)
     true_ssm = reference.to_ssm(LINEAR, jnp.float32)
     _, batch = _data(4, 1, 20)
     obs, act = batch.observations[0], batch.actions[0]
