@@ -15,13 +15,11 @@ from __future__ import annotations
 import argparse
 
 import jax
-import jax.numpy as jnp
 
 import envs
 from benchmarks._util import block, compile_seconds, interleaved_medians, machine
 from embrl_jax import em, models, ppo
-from embrl_jax.task import rollout
-from embrl_jax.train import TrainConfig, make_train
+from embrl_jax.train import TrainConfig, make_train, random_rollouts
 
 
 def time_run(env, config, seeds, repeats):
@@ -52,9 +50,7 @@ def part_scaling(env, config, seeds, repeats):
     tn)}``: one seed without vmap, one seed under vmap, ``seeds`` seeds under
     vmap.
     """
-    low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
-    policy = lambda k, o, t: jax.random.uniform(k, low.shape, minval=low, maxval=high)
-    data = jax.vmap(lambda k: rollout(k, env, policy))(jax.random.split(jax.random.key(4), config.batch_size))
+    data = random_rollouts(env, jax.random.key(4), config.batch_size)
     batch = em.Batch(data.observations, data.actions, data.rewards)
     em_config = config.em_config
 

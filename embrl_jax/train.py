@@ -309,11 +309,15 @@ def make_train(env, config: TrainConfig):
     return train
 
 
-def random_return(env, key: jax.Array, num_episodes: int = 32) -> jax.Array:
-    """Mean return of uniformly random actions on the true system (the normalization's zero)."""
+def random_rollouts(env, key: jax.Array, num_episodes: int):
+    """``num_episodes`` episodes of uniformly random actions on the true system (a batched ``Trajectory``)."""
     from embrl_jax.task import rollout
 
     low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
     policy = lambda k, o, t: jax.random.uniform(k, low.shape, minval=low, maxval=high)
-    trajs = jax.vmap(lambda k: rollout(k, env, policy))(jax.random.split(key, num_episodes))
-    return jnp.mean(jnp.sum(trajs.rewards, axis=-1))
+    return jax.vmap(lambda k: rollout(k, env, policy))(jax.random.split(key, num_episodes))
+
+
+def random_return(env, key: jax.Array, num_episodes: int = 32) -> jax.Array:
+    """Mean return of uniformly random actions on the true system (the normalization's zero)."""
+    return jnp.mean(jnp.sum(random_rollouts(env, key, num_episodes).rewards, axis=-1))

@@ -52,17 +52,14 @@ import numpy as np
 import envs
 from embrl_jax import em, models
 from embrl_jax.filters.kalman import extended_kalman_filter
-from embrl_jax.task import rollout
+from embrl_jax.train import random_rollouts
 
 METHODS = ("ek-embrl", "p-embrl", "tsr", "or", "oracle")
 
 
 def sample(env, num: int, seed: int):
     """``num`` uniformly-random-action trajectories of ``env``."""
-    low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
-    policy = lambda k, o, t: jax.random.uniform(k, low.shape, minval=low, maxval=high)
-    keys = jax.random.split(jax.random.key(seed), num)
-    return jax.jit(jax.vmap(lambda k: rollout(k, env, policy)))(keys)
+    return jax.jit(random_rollouts, static_argnums=(0, 2))(env, jax.random.key(seed), num)
 
 
 def learn(env, method: str, config: em.EMConfig, train, test, clean, steps: int, batch_size: int):
