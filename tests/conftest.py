@@ -1,14 +1,42 @@
-"""Test configuration: strict rank promotion, and an ``x64`` fixture.
+"""Test configuration: quick compilation, one compilation cache, strict rank promotion, an ``x64`` fixture.
 
 Tests run in float32 by default (the library default); tests that compare
 against float64 references request the ``x64`` fixture, which enables 64-bit
 types for that test only.
+
+The suite is bound by XLA compilation, not by running (a tiny training loop
+compiles in about 30 s on 2 CPU cores and runs in 0.2 s). XLA's backend
+optimizations are off for the session, except where a test asks for them
+(``tests/compiling.py``). Several modules build the same program from
+separate closures (``jax.jit``'s in-memory cache keys on the function object,
+so each would compile it again); one persistent compilation cache per
+session, in a fresh temporary folder, lets the second build load the first
+one's executable. It starts empty, so no result depends
+on an earlier run. The pytest-xdist workers (``-n`` in pyproject.toml) inherit
+the folder from the controlling process through ``_CACHE_VARIABLE``.
 """
 
-import jax
-import pytest
+import os
+import tempfile
+
+from tests.compiling import QUICK_XLA_FLAGS
+
+# Before any backend exists: XLA reads XLA_FLAGS once, when it starts.
+if QUICK_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + QUICK_XLA_FLAGS).strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+_CACHE_VARIABLE = "EMBRL_JAX_TEST_COMPILATION_CACHE"
+if _CACHE_VARIABLE not in os.environ:
+    _CACHE = tempfile.TemporaryDirectory(prefix="embrl-jax-test-cache-")  # removed when the session ends
+    os.environ[_CACHE_VARIABLE] = _CACHE.name
+jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VARIABLE])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 @pytest.fixture

@@ -3,7 +3,9 @@
 The end-to-end tests run the command in subprocesses (as a user would, and so
 that a killed run or a failed orbax restore cannot disturb the test process)
 on a tiny TSR configuration of a 10-step pendulum. They share one persistent
-compilation cache, so only the first process of each program compiles it.
+compilation cache, so only the first process of each program compiles it, and
+compile without XLA's backend optimizations, as the test process does
+(``tests/compiling.py``).
 """
 
 import dataclasses
@@ -23,6 +25,7 @@ import pytest
 
 from embrl_jax import _runs, checkpoint, cli, em, ppo
 from embrl_jax.train import TrainConfig
+from tests.compiling import QUICK_XLA_FLAGS
 from tests.test_train import TINY
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -234,8 +237,8 @@ def _snapshot(folder) -> dict:
 @pytest.fixture(scope="module")
 def sub_env(tmp_path_factory):
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
     env.update(
+        XLA_FLAGS=QUICK_XLA_FLAGS,
         JAX_PLATFORMS="cpu",
         JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax_cache")),
         JAX_NUMPY_RANK_PROMOTION="raise",
@@ -463,7 +466,7 @@ def test_seeds_shard_over_devices_with_the_same_metrics(finished, tmp_path, sub_
     script.write_text(textwrap.dedent(SHARDING_SCRIPT))
     out = tmp_path / "sharded"
     argv = [sys.executable, str(script), *RUN, "--method", "tsr", "--num-outer-steps", "2", "--out", str(out)]
-    env = dict(sub_env, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env = dict(sub_env, XLA_FLAGS=QUICK_XLA_FLAGS + " --xla_force_host_platform_device_count=4")
     done = subprocess.run(argv, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout.strip().splitlines()[-1])

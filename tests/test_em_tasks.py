@@ -9,6 +9,7 @@ import envs
 from embrl_jax import em, models
 from embrl_jax.filters.kalman import extended_kalman_smoother
 from embrl_jax.task import rollout
+from tests.compiling import optimized_jit
 
 
 def _random_policy(key, obs, t):
@@ -38,7 +39,7 @@ def _learn(method, env, data, config, steps, batch_size=16):
         batch = em.Batch(data.observations[idx], data.actions[idx], data.rewards[idx])
         return em.model_learning_step(key_step, state, batch, env, config)
 
-    @jax.jit
+    @optimized_jit
     def run(key):
         key_init, key_steps = jax.random.split(key)
         state = em.em_init(key_init, env, config, state_dim=state_dim)
@@ -58,7 +59,12 @@ def pendulum():
 
 def test_p_embrl_model_beats_observation_regression_on_pendulum(pendulum):
     env, train, test, clean = pendulum
-    config = em.EMConfig(estimator="pf", init_noise=0.01, noise_offset=1e-3, gate_tolerance=1.0)
+    # 128 particles and 16 smoothed trajectories (half and a half of EMConfig's
+    # defaults) cost about 60% of the time and measured no worse (0.0368
+    # against 0.0376 with the defaults).
+    config = em.EMConfig(
+        estimator="pf", init_noise=0.01, noise_offset=1e-3, gate_tolerance=1.0, num_particles=128, num_smoothed=16
+    )
     errors = {}
     for method in ("pf", "or", "tsr"):
         state, infos = _learn(method, env, train, config, steps=10)
@@ -69,7 +75,7 @@ def test_p_embrl_model_beats_observation_regression_on_pendulum(pendulum):
             assert np.all(np.asarray(infos.elbo_after) > np.asarray(infos.elbo_before)[0])
     # Observed with R = I, OR's regression on noisy inputs is badly attenuated
     # (measured 0.270); P-EMBRL, inferring states, gets within 2x of TSR, which
-    # sees the true states (measured 0.038 vs 0.026 after 10 steps).
+    # sees the true states (measured 0.037 vs 0.026 after 10 steps).
     assert errors["pf"] < 0.2 * errors["or"], errors
     assert errors["pf"] < 2.0 * errors["tsr"], errors
 
@@ -95,7 +101,10 @@ def test_ek_embrl_model_beats_observation_regression_on_diff_drive():
         errors[method] = float(em.one_step_error(state.dynamics, test.states, test.actions, clean))
         assert np.all(np.isfinite(np.asarray(infos.m_loss)))
     # Measured 4.3e-4 (EK-EMBRL), 2.3e-2 (OR), 5.0e-5 (TSR). The paper's claim
-    # of TSR-like models is not met here: EM stays about 9x above TSR.
+    # of TSR-like models is not met here: EM stays about 9x above TSR. Nor can
+    # it be at R / Q = 100: maximum likelihood of the true two-constant
+    # kinematics from the observations is 7.5-13x TSR's error on the same
+    # model class (experiments/efficiency.py).
     assert errors["ekf"] < 0.05 * errors["or"], errors
     assert errors["ekf"] < 12.0 * errors["tsr"], errors
 
@@ -113,7 +122,7 @@ def test_prior_assisted_e_steps_on_occluded_cartpole():
     learned_ssm = models.dynamics_ssm(fresh.dynamics, env, noise=models.noise_cov(fresh.dynamics) + 1e-4 * jnp.eye(4))
     prior_filter = learned_ssm._replace(transition_fn=prior.transition_fn, transition_cov=prior.transition_cov + 1e-4 * jnp.eye(4))
 
-    @jax.jit
+    @optimized_jit
     def estimation_error(o, a):
         def err(ssm):
             means = jax.vmap(lambda o, a: extended_kalman_smoother(ssm, o, a).means)(o, a)
@@ -128,7 +137,7 @@ def test_prior_assisted_e_steps_on_occluded_cartpole():
     for name, prior_steps in (("scratch", 0), ("prior", 10**6)):
         config = em.EMConfig(prior_steps=prior_steps, **base)
 
-        @jax.jit
+        @optimized_jit
         def run(key):
             def _step(state, key):
                 """One model-learning step on all trajectories."""

@@ -1,6 +1,6 @@
 """Algorithm 1 learns: on pendulum (R = I), P-EMBRL balances through its filter and OR does not.
 
-The default ``TrainConfig`` for 5 of its 10 outer steps, one seed, so the
+The default ``TrainConfig`` for 4 of its 10 outer steps, one seed, so the
 default suite proves learning in a few minutes; the full 5-seed numbers are in
 the README (``experiments/compare.py``). Reference points on this task:
 uniformly random actions return about 12, a PD controller on the true model's
@@ -19,8 +19,9 @@ import pytest
 
 import envs
 from embrl_jax.train import TrainConfig, make_train, random_return
+from tests.compiling import optimized_jit
 
-BUDGET = TrainConfig(num_outer_steps=5, eval_episodes=16)
+BUDGET = TrainConfig(num_outer_steps=4, eval_episodes=16)
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +30,7 @@ def curves():
     out = {"random": float(random_return(env, jax.random.key(123), 64))}
     for method in ("p-embrl", "or"):
         config = dataclasses.replace(BUDGET, method=method)
-        _, metrics = jax.jit(make_train(env, config))(jax.random.key(0))
+        _, metrics = optimized_jit(make_train(env, config))(jax.random.key(0))
         out[method] = np.asarray(metrics.eval_return)
     return out
 
@@ -40,12 +41,12 @@ def _late(curve):
 
 
 def test_p_embrl_learns_to_balance_through_its_filter(curves):
-    # Measured: 23.0, 76.9, 80.9, 80.0, 78.9 over the 5 outer steps (late mean
-    # 79.5) against random 12.0. The bar is half way from random to the
+    # Measured: 23.0, 76.9, 80.9, 80.0 over the 4 outer steps (late mean
+    # 80.5) against random 12.0. The bar is half way from random to the
     # true-model filter's PD controller.
     assert _late(curves["p-embrl"]) > curves["random"] + 0.5 * (89.0 - curves["random"]), curves
 
 
 def test_p_embrl_clearly_beats_observation_regression(curves):
-    # Measured: OR -36.5, -8.0, -17.8, -5.3, -8.4 (late mean -6.9).
+    # Measured: OR -36.5, -8.0, -17.8, -5.3 (late mean -11.6).
     assert _late(curves["p-embrl"]) > _late(curves["or"]) + 40.0, curves

@@ -30,6 +30,7 @@ from embrl_jax.ppo import (
     running_stats_update,
     value_loss,
 )
+from tests.compiling import optimized_jit
 
 # ---------------------------------------------------------------------------
 # GAE and losses
@@ -458,8 +459,8 @@ def test_ppo_learns_pendulum_balancing_with_warm_start():
     mdp = _pendulum_mdp()
     # The defaults, in two warm-started calls of 30 updates (2 x 123k steps), as EMBRL retrains.
     config = PPOConfig(num_updates=30)
-    train = jax.jit(lambda k, s: ppo_train(k, s, mdp, config))
-    score = jax.jit(lambda k, s: evaluate(k, s, mdp, 64))
+    train = optimized_jit(lambda k, s: ppo_train(k, s, mdp, config))
+    score = optimized_jit(lambda k, s: evaluate(k, s, mdp, 64))
     key_init, key_train1, key_train2, key_eval, key_random = jax.random.split(jax.random.PRNGKey(0), 5)
     state = ppo_init(key_init, config, obs_dim=2, action_dim=1)
     random_return = float(_random_policy_return(key_random, mdp, 64))

@@ -17,8 +17,6 @@ import envs
 from embrl_jax.task import POMDP, check_task, rollout
 from envs.brax_interop import BraxEnv, from_brax
 
-# brax warns that it is unmaintained whenever it loads a model.
-pytestmark = pytest.mark.filterwarnings("ignore:Brax System:UserWarning")
 
 
 def test_task_under_brax_env_api_with_wrappers():

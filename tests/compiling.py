@@ -1,0 +1,25 @@
+"""How the tests compile: XLA's backend optimizations off, except for the long-running tests.
+
+Most tests run tiny shapes, so their time is XLA:CPU compilation, not
+execution: the tiny training loop of ``tests/test_train.py`` compiles in about
+31 s and runs in 0.2 s on 2 CPU cores; without LLVM's optimization passes it
+compiles in about 20 s. ``tests/conftest.py`` therefore adds ``QUICK_XLA_FLAGS``
+to ``XLA_FLAGS`` for the whole session (and the command's subprocesses get it
+too). The programs compute the same functions; only the generated machine code
+is less optimized.
+
+The tests whose time is execution (learning thresholds, system
+identification, PPO learning) compile with ``optimized_jit``, which restores
+XLA's default level for that one program: unoptimized, they ran markedly
+slower (the PPO learning test 43 s against 34 s).
+"""
+
+import jax
+
+QUICK_XLA_FLAGS = "--xla_backend_optimization_level=0"
+_DEFAULT_LEVEL = {"xla_backend_optimization_level": 2}  # XLA's default
+
+
+def optimized_jit(fun, **kwargs):
+    """``jax.jit(fun, **kwargs)`` compiled at XLA's default optimization level."""
+    return jax.jit(fun, compiler_options=_DEFAULT_LEVEL, **kwargs)
