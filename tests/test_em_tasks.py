@@ -59,9 +59,9 @@ def pendulum():
 
 def test_p_embrl_model_beats_observation_regression_on_pendulum(pendulum):
     env, train, test, clean = pendulum
-    # 128 particles and 16 smoothed trajectories (half and a half of EMConfig's
-    # defaults) cost about 60% of the time and measured no worse (0.0368
-    # against 0.0376 with the defaults).
+    # 128 particles and 16 smoothed trajectories (half of EMConfig's defaults):
+    # the P-EMBRL learner took 58 s instead of 94 s and measured no worse
+    # (0.0368 against 0.0376 with the defaults).
     config = em.EMConfig(
         estimator="pf", init_noise=0.01, noise_offset=1e-3, gate_tolerance=1.0, num_particles=128, num_smoothed=16
     )

@@ -41,12 +41,12 @@ def _late(curve):
 
 
 def test_p_embrl_learns_to_balance_through_its_filter(curves):
-    # Measured: 23.0, 76.9, 80.9, 80.0 over the 4 outer steps (late mean
-    # 80.5) against random 12.0. The bar is half way from random to the
+    # Measured in a 5-outer-step run, whose first 4 steps are this scan: 23.0,
+    # 76.9, 80.9, 80.0 (late mean 80.5) against random 12.0. The bar is half way from random to the
     # true-model filter's PD controller.
     assert _late(curves["p-embrl"]) > curves["random"] + 0.5 * (89.0 - curves["random"]), curves
 
 
 def test_p_embrl_clearly_beats_observation_regression(curves):
-    # Measured: OR -36.5, -8.0, -17.8, -5.3 (late mean -11.6).
+    # Measured the same way: OR -36.5, -8.0, -17.8, -5.3 (late mean -11.6).
     assert _late(curves["p-embrl"]) > _late(curves["or"]) + 40.0, curves
