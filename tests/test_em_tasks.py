@@ -65,10 +65,11 @@ def test_p_embrl_model_beats_observation_regression_on_pendulum(pendulum):
     config = em.EMConfig(
         estimator="pf", init_noise=0.01, noise_offset=1e-3, gate_tolerance=1.0, num_particles=128, num_smoothed=16
     )
-    errors = {}
+    errors, noisy = {}, {}
     for method in ("pf", "or", "tsr"):
         state, infos = _learn(method, env, train, config, steps=10)
         errors[method] = float(em.one_step_error(state.dynamics, test.states, test.actions, clean))
+        noisy[method] = float(em.one_step_error(state.dynamics, test.states, test.actions))
         assert np.all(np.isfinite(np.asarray(infos.m_loss)))
         if method == "pf":
             assert float(jnp.mean(infos.accept_rate)) > 0.5
@@ -78,6 +79,11 @@ def test_p_embrl_model_beats_observation_regression_on_pendulum(pendulum):
     # sees the true states (measured 0.037 vs 0.026 after 10 steps).
     assert errors["pf"] < 0.2 * errors["or"], errors
     assert errors["pf"] < 2.0 * errors["tsr"], errors
+    # Against the true next states (noise included, the error the linear
+    # system identification test compares with the true model's); measured
+    # 0.0373 (P-EMBRL), 0.272 (OR), 0.0265 (TSR):
+    assert noisy["pf"] < 0.2 * noisy["or"], noisy
+    assert noisy["pf"] < 2.0 * noisy["tsr"], noisy
 
 
 def _random_actions(key, obs, t):
@@ -95,16 +101,26 @@ def test_ek_embrl_model_beats_observation_regression_on_diff_drive():
     # states (its ELBO passes the true model's while the error on true states
     # grows; see EMConfig.weight_decay) and ends near 4e-3.
     config = em.EMConfig(estimator="ekf", gate_tolerance=1.0, weight_decay=3.0)
-    errors = {}
+    errors, noisy = {}, {}
     for method in ("ekf", "or", "tsr"):
         state, infos = _learn(method, env, train, config, steps=20)
         errors[method] = float(em.one_step_error(state.dynamics, test.states, test.actions, clean))
+        noisy[method] = float(em.one_step_error(state.dynamics, test.states, test.actions))
         assert np.all(np.isfinite(np.asarray(infos.m_loss)))
-    # Measured 4.3e-4 (EK-EMBRL), 2.3e-2 (OR), 5.0e-5 (TSR). The paper's claim
-    # of TSR-like models is not met here: EM stays about 9x above TSR. Nor can
-    # it be at R / Q = 100: maximum likelihood of the true two-constant
-    # kinematics from the observations is 7.5-13x TSR's error on the same
-    # model class (experiments/efficiency.py).
+    # One-step error against the true next states, noise included (the error
+    # the linear system identification test compares with the true model's;
+    # the true model's own is the transition noise, 1.00e-3 here): EK-EMBRL
+    # within 2x of TSR and far below OR. Measured 1.43e-3 (EK-EMBRL), 2.39e-2
+    # (OR), 1.05e-3 (TSR); without weight decay EM measured 5.2e-3 and would
+    # fail it.
+    assert noisy["ekf"] < 2.0 * noisy["tsr"], noisy
+    assert noisy["ekf"] < 0.2 * noisy["or"], noisy
+    # Against the noise-free transition, which leaves only the model's own
+    # error: measured 4.3e-4 (EK-EMBRL), 2.3e-2 (OR), 5.0e-5 (TSR). EM stays
+    # about 9x above TSR on this part. No learner from these observations is
+    # expected to be within 2x of TSR on it at R / Q = 100: maximum likelihood
+    # of the true two-constant kinematics from the observations is 7.5-13x
+    # TSR's error on the same model class (experiments/efficiency.py).
     assert errors["ekf"] < 0.05 * errors["or"], errors
     assert errors["ekf"] < 12.0 * errors["tsr"], errors
 
