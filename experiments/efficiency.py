@@ -36,8 +36,10 @@ What we measured (2 CPU cores):
   is 7-9x TSR's (``experiments.model_error``), inside this range.
 - ``--transition-noise 1e-2``: TSR 3.5e-6, ML 1.3e-5, ratio 3.7 (median 4.4).
 
-So on diff_drive "within 2x of TSR's error" is more than maximum likelihood
-with the true model class achieves.
+So on diff_drive "within 2x of TSR's error against the noise-free
+transition" is more than maximum likelihood with the true model class
+achieves. Against the true next states (noise included) EK-EMBRL's model is
+within 1.4x of TSR's (tests/test_em_tasks.py).
 """
 
 from __future__ import annotations
