@@ -56,6 +56,7 @@ from envs._base import body_velocity_step
 from envs.diff_drive import wheel_kinematics
 from embrl_jax.filters.kalman import extended_kalman_filter
 from embrl_jax.train import random_rollouts
+from experiments import positive_int
 
 
 def kinematics(env, log_constants: jax.Array, state: jax.Array, action: jax.Array) -> jax.Array:
@@ -109,15 +110,12 @@ def trial(env, key: jax.Array, num_trajectories: int, fit_steps: int):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trajectories", type=int, default=32)
-    parser.add_argument("--datasets", type=int, default=8)
+    parser.add_argument("--trajectories", type=positive_int, default=32)
+    parser.add_argument("--datasets", type=positive_int, default=8)
     parser.add_argument("--transition-noise", type=float, default=1e-3)
-    parser.add_argument("--fit-steps", type=int, default=3000)
+    parser.add_argument("--fit-steps", type=positive_int, default=3000)
     parser.add_argument("--seed", type=int, default=7)
     args = parser.parse_args()
-    for name in ("trajectories", "datasets", "fit_steps"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if not args.transition_noise > 0:
         parser.error(f"--transition-noise must be positive, got {args.transition_noise}")
     env = envs.make("diff_drive", transition_noise=args.transition_noise)

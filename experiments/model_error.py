@@ -53,6 +53,7 @@ import envs
 from embrl_jax import em, models
 from embrl_jax.filters.kalman import extended_kalman_filter
 from embrl_jax.train import random_rollouts
+from experiments import positive_int
 
 METHODS = ("ek-embrl", "p-embrl", "tsr", "or", "oracle")
 
@@ -99,15 +100,12 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="diff_drive")
     parser.add_argument("--method", default="ek-embrl", choices=METHODS)
-    parser.add_argument("--steps", type=int, default=40)
-    parser.add_argument("--trajectories", type=int, default=32)
+    parser.add_argument("--steps", type=positive_int, default=40)
+    parser.add_argument("--trajectories", type=positive_int, default=32)
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--weight-decay", type=float, default=3.0)
-    parser.add_argument("--every", type=int, default=5)
+    parser.add_argument("--every", type=positive_int, default=5)
     args = parser.parse_args()
-    for name in ("steps", "trajectories", "every"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     if args.weight_decay < 0:
         parser.error(f"--weight-decay must be >= 0, got {args.weight_decay}")
     if not 0 < args.batch <= args.trajectories:
