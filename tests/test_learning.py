@@ -42,8 +42,8 @@ def _late(curve):
 
 def test_p_embrl_learns_to_balance_through_its_filter(curves):
     # Measured in a 5-outer-step run, whose first 4 steps are this scan: 23.0,
-    # 76.9, 80.9, 80.0 (late mean 80.5) against random 12.0. The bar is half way from random to the
-    # true-model filter's PD controller.
+    # 76.9, 80.9, 80.0 (late mean 80.5) against random 12.0. The bar is half
+    # way from random to the true-model filter's PD controller.
     assert _late(curves["p-embrl"]) > curves["random"] + 0.5 * (89.0 - curves["random"]), curves
 
 
