@@ -1,0 +1,68 @@
+"""A compact DreamerV3 baseline (Hafner et al., 2023) for the task protocol of ``embrl_jax.task``.
+
+Modules: ``ops`` (symlog, twohot, categorical latents, KL balancing,
+lambda-returns, return normalization), ``optim`` (the official optimizer as
+an ``optax.GradientTransformation``), ``networks`` (RSSM, encoder, heads,
+actor, critic as pure functions of parameter dicts), ``agent`` (losses and
+the update), ``trainer`` (``make_dreamer_trainer``: the whole loop as one
+jittable, vmappable function) and ``config`` (``DreamerConfig``, our small
+preset, and ``tiny_config`` for tests).
+"""
+
+from embrl_jax.dreamer.agent import AgentState, LossInfo, Steps, agent_init, loss_fn, steps_from_episodes, update
+from embrl_jax.dreamer.config import DreamerConfig, tiny_config
+from embrl_jax.dreamer.ops import (
+    PercentileNorm,
+    kl_balance_losses,
+    lambda_return,
+    percentile_norm_init,
+    percentile_norm_stats,
+    percentile_norm_update,
+    symexp,
+    symexp_bins,
+    symlog,
+    twohot_encode,
+    twohot_loss,
+    twohot_mean,
+)
+from embrl_jax.dreamer.optim import DreamerOptState, dreamer_optimizer
+from embrl_jax.dreamer.trainer import (
+    DreamerState,
+    DreamerTrainer,
+    Episode,
+    make_dreamer_trainer,
+    run_episode,
+    sample_steps,
+)
+
+__all__ = [
+    "AgentState",
+    "DreamerConfig",
+    "DreamerOptState",
+    "DreamerState",
+    "DreamerTrainer",
+    "Episode",
+    "LossInfo",
+    "PercentileNorm",
+    "Steps",
+    "agent_init",
+    "dreamer_optimizer",
+    "kl_balance_losses",
+    "lambda_return",
+    "loss_fn",
+    "make_dreamer_trainer",
+    "percentile_norm_init",
+    "percentile_norm_stats",
+    "percentile_norm_update",
+    "run_episode",
+    "sample_steps",
+    "steps_from_episodes",
+    "symexp",
+    "symexp_bins",
+    "symlog",
+    "tiny_config",
+    "twohot_encode",
+    "twohot_loss",
+    "twohot_mean",
+    "update",
+]

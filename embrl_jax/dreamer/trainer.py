@@ -1,0 +1,269 @@
+"""The DreamerV3 training loop as one jittable function: ``make_dreamer_trainer(env, config)``.
+
+Each outer step (one ``lax.scan`` iteration)::
+
+    collect trajectories_per_step episodes on the true system: the RSSM
+        posterior filters the observations, the actor samples from its
+        distribution on the posterior state (exploration by the policy itself)
+    add them to the replay buffer (whole episodes as arrays)
+    make the updates the train ratio has accumulated: floor(env_steps *
+        train_ratio / (batch_size * batch_length)) minus those already made
+    evaluate the actor's mean action through the posterior for eval_episodes
+
+Actions live in ``[-1, 1]`` for the networks and replay; the environment
+receives them mapped affinely onto ``[action_low, action_high]``.
+
+``Metrics`` (``embrl_jax.train.Metrics``) per outer step: ``env_steps`` real
+steps so far; ``eval_return`` the mean evaluation return; ``model_error``
+and ``estimation_error`` NaN (DreamerV3 has no state-space model or state
+estimate to compare with the true state); ``elbo`` the negative world-model
+loss (``rec + rew + con + dyn + 0.1 rep``, a scaled and free-nats-clipped
+negative ELBO), averaged over the outer step's updates (NaN without
+updates); ``accept_rate`` 1.0 (every update is applied); ``ppo_return`` the
+mean imagined lambda-return ``R_0`` from the posterior states of the
+replayed batches (value-bootstrapped after 15 imagined steps), averaged over
+the updates.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from embrl_jax import buffer as replay
+from embrl_jax.dreamer import agent as dreamer_agent
+from embrl_jax.dreamer import networks as nets
+from embrl_jax.dreamer.config import DreamerConfig
+from embrl_jax.task import check_task, obs_shape
+from embrl_jax.train import Metrics
+
+
+class Episode(NamedTuple):
+    """One episode as stored in replay (DESIGN.md's layout)."""
+
+    observations: jax.Array  # (T+1, O)
+    actions: jax.Array  # (T, A) the actor's actions, clipped to [-1, 1]
+    rewards: jax.Array  # (T,) r(s_t, a_t, s_{t+1})
+
+
+class DreamerState(NamedTuple):
+    """Everything carried between outer steps (a pytree of arrays)."""
+
+    agent: dreamer_agent.AgentState
+    buffer: replay.ReplayBuffer  # of Episode
+    key: jax.Array
+    env_steps: jax.Array  # () int32 real environment steps so far
+    updates: jax.Array  # () int32 updates made so far
+
+
+class DreamerTrainer(NamedTuple):
+    """DreamerV3 for one task and config, as pure functions (integer arguments are static)."""
+
+    init: Callable[[jax.Array], DreamerState]
+    chunk: Callable[[DreamerState, int], tuple[DreamerState, Metrics]]
+    train: Callable[[jax.Array], tuple[DreamerState, Metrics]]
+    evaluate: Callable[[jax.Array, DreamerState, int], tuple[jax.Array, jax.Array]]
+
+
+class _EpisodeCarry(NamedTuple):
+    """Carry of ``run_episode``'s scan."""
+
+    state: jax.Array  # (D,) s_t
+    observation: jax.Array  # (O,) o_t
+    latent: nets.Latent  # the posterior state before o_t
+    prev_action: jax.Array  # (A,) a_{t-1}
+
+
+def run_episode(
+    key: jax.Array, params: nets.Params, env: Any, config: DreamerConfig, stochastic: bool
+) -> tuple[Episode, jax.Array]:
+    """One episode of the actor on ``env``, acting on the RSSM posterior of the observations.
+
+    Args:
+      key: PRNG key.
+      params: the networks.
+      env: the task.
+      config: settings.
+      stochastic: sample actions (collection) or take the mean (evaluation).
+
+    Returns:
+      ``(Episode, states (T+1, D))``.
+    """
+    horizon = int(env.horizon)
+    low = jnp.asarray(env.action_low)
+    high = jnp.asarray(env.action_high)
+    key_init, key_obs, key_steps = jax.random.split(key, 3)
+    state0 = env.init(key_init)
+    obs0 = env.observe(key_obs, state0)
+    carry0 = _EpisodeCarry(state0, obs0, nets.initial_latent(config), jnp.zeros(int(env.action_dim)))
+
+    def _step(carry: _EpisodeCarry, inputs):
+        """Filters o_t, acts, and samples s_{t+1}, o_{t+1} and r_t."""
+        key_t, t = inputs
+        key_post, key_act, key_trans, key_observe = jax.random.split(key_t, 4)
+        tokens = nets.encode(params, carry.observation)
+        latent, _ = nets.observe_step(key_post, params, carry.latent, carry.prev_action, tokens, t == 0, config)
+        mean, std = nets.policy_dist(params, nets.features(latent), config)
+        action = mean + std * jax.random.normal(key_act, mean.shape, mean.dtype) if stochastic else mean
+        action = jnp.clip(action, -1.0, 1.0)
+        env_action = (low + 0.5 * (action + 1.0) * (high - low)).astype(carry.state.dtype)
+        nxt = env.transition(key_trans, carry.state, env_action)
+        obs = env.observe(key_observe, nxt)
+        reward = env.reward(carry.state, env_action, nxt)
+        return _EpisodeCarry(nxt, obs, latent, action), (nxt, obs, action, reward)
+
+    steps = (jax.random.split(key_steps, horizon), jnp.arange(horizon, dtype=jnp.int32))
+    _, (states, observations, actions, rewards) = jax.lax.scan(_step, carry0, steps)
+    episode = Episode(jnp.concatenate([obs0[None], observations]), actions, rewards)
+    return episode, jnp.concatenate([state0[None], states])
+
+
+def sample_steps(
+    key: jax.Array, buffer: replay.ReplayBuffer, batch_size: int, length: int
+) -> dreamer_agent.Steps:
+    """Draws ``batch_size`` sequences of ``length`` steps from the stored episodes.
+
+    A sequence starts at a uniformly random step of a uniformly random
+    filled slot and runs on through the next slots (``is_first`` marks each
+    episode start inside it); its first step is flagged ``is_first`` too, so
+    that the filter starts from the zero state.
+
+    Returns:
+      ``Steps`` with leaves ``(batch_size, length, ...)``.
+    """
+    data: Episode = buffer.data
+    per_episode = data.observations.shape[1]
+    size = jnp.maximum(buffer.size, 1)
+    key_episode, key_offset = jax.random.split(key)
+    first_episode = jax.random.randint(key_episode, (batch_size,), 0, size)
+    offset = jax.random.randint(key_offset, (batch_size,), 0, per_episode)
+    flat = offset[:, None] + jnp.arange(length)[None, :]
+    episode = (first_episode[:, None] + flat // per_episode) % size
+    position = flat % per_episode
+    steps = dreamer_agent.steps_from_episodes(data.observations, data.actions, data.rewards)
+    steps = jax.tree.map(lambda x: x[episode, position], steps)
+    start = jnp.broadcast_to(jnp.asarray(np.arange(length) == 0)[None, :], (batch_size, length))
+    return steps._replace(is_first=steps.is_first | start)
+
+
+def updates_bound(env_steps_per_outer_step: int, config: DreamerConfig) -> int:
+    """The most updates one outer step can make: ``ceil(env steps * train_ratio / (B L))``."""
+    rate = env_steps_per_outer_step * config.train_ratio / (config.batch_size * config.batch_length)
+    return max(1, math.ceil(rate - 1e-9))
+
+
+def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
+    """DreamerV3 on ``env`` as pure, jittable, vmappable functions.
+
+    Args:
+      env: a task with vector observations ``(O,)`` (the task protocol of
+        ``embrl_jax.task``).
+      config: settings.
+
+    Returns:
+      ``DreamerTrainer(init, chunk, train, evaluate)``: ``init(key) ->
+      state``; ``chunk(state, num_outer_steps) -> (state, Metrics)`` with
+      leaves ``(num_outer_steps,)``; ``train(key) = chunk(init(key),
+      config.num_outer_steps)``; ``evaluate(key, state, num_episodes) ->
+      (returns (E,), estimation_error ())`` (NaN: no state estimate).
+
+    Raises:
+      ValueError: when ``env`` does not implement the task protocol, its
+        observations are not vectors, or ``config`` is not a ``DreamerConfig``.
+
+    >>> import jax, envs
+    >>> from embrl_jax.dreamer import make_dreamer_trainer, tiny_config
+    >>> trainer = make_dreamer_trainer(envs.make("pendulum", horizon=4), tiny_config(num_outer_steps=1))
+    >>> state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    >>> metrics.eval_return.shape, int(metrics.env_steps[0])
+    ((1,), 4)
+    """
+    if not isinstance(config, DreamerConfig):
+        raise ValueError(f"config must be a DreamerConfig, got {type(config).__name__}")
+    check_task(env)
+    shape = obs_shape(env)
+    if len(shape) != 1:
+        raise ValueError(f"DreamerV3 here needs vector observations (O,), got observation shape {shape}")
+    obs_dim, action_dim, horizon = shape[0], int(env.action_dim), int(env.horizon)
+    env_steps_per_outer_step = config.trajectories_per_step * horizon
+    max_updates = updates_bound(env_steps_per_outer_step, config)
+    updates_per_env_step = config.train_ratio / (config.batch_size * config.batch_length)
+
+    def init(key: jax.Array) -> DreamerState:
+        key_agent, key_state = jax.random.split(key)
+        agent = dreamer_agent.agent_init(key_agent, config, obs_dim, action_dim)
+        dtype = jnp.zeros(()).dtype
+        example = Episode(
+            jax.ShapeDtypeStruct((horizon + 1, obs_dim), dtype),
+            jax.ShapeDtypeStruct((horizon, action_dim), dtype),
+            jax.ShapeDtypeStruct((horizon,), dtype),
+        )
+        buffer = replay.buffer_init(example, config.buffer_capacity)
+        zero = jnp.zeros((), jnp.int32)
+        return DreamerState(agent, buffer, key_state, zero, zero)
+
+    def evaluate(key: jax.Array, state: DreamerState, num_episodes: int) -> tuple[jax.Array, jax.Array]:
+        keys = jax.random.split(key, int(num_episodes))
+        episodes, _ = jax.vmap(lambda k: run_episode(k, state.agent.params, env, config, False))(keys)
+        returns = episodes.rewards.sum(-1)
+        return returns, jnp.full((), jnp.nan, returns.dtype)
+
+    def _outer_step(state: DreamerState, _) -> tuple[DreamerState, Metrics]:
+        """Collect, store, update as scheduled, evaluate."""
+        key, key_collect, key_update, key_eval = jax.random.split(state.key, 4)
+        collect_keys = jax.random.split(key_collect, config.trajectories_per_step)
+        episodes, _ = jax.vmap(lambda k: run_episode(k, state.agent.params, env, config, True))(collect_keys)
+        buffer = replay.buffer_add(state.buffer, episodes)
+        env_steps = state.env_steps + env_steps_per_outer_step
+        due = jnp.floor(env_steps.astype(jnp.float32) * updates_per_env_step + 1e-4).astype(jnp.int32)
+        count = jnp.clip(due - state.updates, 0, max_updates)
+
+        def _update(agent, inputs):
+            """One scheduled update (skipped past ``count``)."""
+            key_j, j = inputs
+            key_sample, key_loss = jax.random.split(key_j)
+
+            def _do(agent):
+                steps = sample_steps(key_sample, buffer, config.batch_size, config.batch_length)
+                return dreamer_agent.update(key_loss, agent, steps, config)
+
+            info_shape = jax.eval_shape(_do, agent)[1]
+
+            def _skip(agent):
+                return agent, jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), info_shape)
+
+            agent, info = jax.lax.cond(j < count, _do, _skip, agent)
+            return agent, info
+
+        inputs = (jax.random.split(key_update, max_updates), jnp.arange(max_updates))
+        agent, infos = jax.lax.scan(_update, state.agent, inputs)
+        done = jnp.arange(max_updates) < count
+
+        def _mean(x):
+            return jnp.where(count > 0, jnp.sum(jnp.where(done, x, 0.0)) / jnp.maximum(count, 1), jnp.nan)
+
+        new_state = DreamerState(agent, buffer, key, env_steps, state.updates + count)
+        returns, estimation_error = evaluate(key_eval, new_state, config.eval_episodes)
+        nan = jnp.full((), jnp.nan, returns.dtype)
+        metrics = Metrics(
+            env_steps=env_steps,
+            eval_return=returns.mean(),
+            model_error=nan,
+            estimation_error=estimation_error,
+            elbo=-_mean(infos.world_model_loss),
+            accept_rate=jnp.where(count > 0, jnp.ones((), returns.dtype), nan),
+            ppo_return=_mean(infos.imagined_return),
+        )
+        return new_state, metrics
+
+    def chunk(state: DreamerState, num_outer_steps: int) -> tuple[DreamerState, Metrics]:
+        return jax.lax.scan(_outer_step, state, None, length=int(num_outer_steps))
+
+    def train(key: jax.Array) -> tuple[DreamerState, Metrics]:
+        return chunk(init(key), config.num_outer_steps)
+
+    return DreamerTrainer(init, chunk, train, evaluate)
