@@ -23,9 +23,10 @@ term): they differ between a filtered and a smoothed posterior, which the
 evidence-gated smoothing of §V-C compares.
 
 Particle posteriors (§VI-B): ``particle_expected_log_joint`` (Monte Carlo
-``Q`` over trajectories), ``particle_entropy`` and
-``weighted_particle_entropy`` (plug-in Gaussian entropies); see the section
-comment above them.
+``Q`` over trajectories), ``particle_entropy`` (a Gaussian Markov-chain fit to
+sampled trajectories, or the paper's plug-in sum of marginal entropies) and
+``weighted_particle_entropy`` (plug-in, weighted filter particles); see the
+section comment above them.
 """
 
 from __future__ import annotations
@@ -128,17 +129,21 @@ def gaussian_entropy(posterior) -> jax.Array:
 #
 # A particle posterior is a set of trajectories s^m_{0:T} (backward-simulated,
 # or ancestor-traced and optionally weighted). Q is a Monte Carlo average of
-# the complete-data log-likelihood over them; H is the plug-in Gaussian
-# entropy of their marginals,
+# the complete-data log-likelihood over them. H is a Gaussian entropy
+# estimate. The paper's plug-in sums the marginal entropies,
 #
 #     H ~= 1/2 sum_t log((2 pi e)^D |Sigma_t|),
 #
 # with Sigma_t the (weighted) sample covariance of the particles at time t.
-# The plug-in H ignores the dependence between time steps, so it is not the
-# entropy of the joint posterior (it overestimates it); it is meant for the
-# relative comparisons of evidence gating (§V-B, §V-C). A collapsed sample
-# (M = 1, or all particles equal) has a singular Sigma_t: the robust Cholesky
-# floors its pivots, giving a very negative but finite entropy.
+# It ignores the dependence between time steps, so it exceeds the entropy of
+# the joint posterior, by more the smoother the paths are; comparing it across
+# posteriors whose Q is computed on paths (§V-C) then favours the one whose
+# marginals are wider. The default of ``particle_entropy`` fits a Gaussian
+# Markov chain to the sample instead (marginal and lag-one moments, the
+# Gaussian posterior's formula), which is consistent with the Q computed on
+# the same paths. A collapsed sample (M = 1, or all paths equal at some t, as
+# ancestor tracing gives at early t) has a singular Sigma_t: the robust
+# Cholesky floors its pivots, giving a very negative but finite entropy.
 
 
 def _check_trajectories(trajectories) -> jax.Array:
@@ -221,28 +226,86 @@ def particle_expected_log_joint(
     return jnp.sum(jnp.where(weights > 0, weights * values, 0.0))
 
 
+def _jittered(covs) -> jax.Array:
+    """``Sigma + j I`` with ``j = 10 eps max(mean|diag Sigma|, sqrt(tiny))`` per matrix.
+
+    Relative ``1e-6`` in float32: invisible next to Monte Carlo error. The
+    absolute floor keeps a collapsed sample's (zero) covariance out of the
+    denormal range, where the Cholesky's pivot floor would flush to 0.
+    """
+    info = jnp.finfo(covs.dtype)
+    scale = jnp.mean(jnp.abs(jnp.diagonal(covs, axis1=-2, axis2=-1)), axis=-1)
+    jitter = 10.0 * info.eps * jnp.maximum(scale, jnp.sqrt(info.tiny))
+    eye = jnp.broadcast_to(jnp.eye(covs.shape[-1], dtype=covs.dtype), covs.shape)
+    return covs + jitter[..., None, None] * eye
+
+
 def _plug_in_entropy(covs) -> jax.Array:
     """``1/2 sum_t log((2 pi e)^D |Sigma_t|)`` for ``covs (T+1, D, D)``."""
     dim = covs.shape[-1]
-    return 0.5 * jnp.sum(dim * (1.0 + _LOG_2PI) + linalg.log_det(covs))
+    return 0.5 * jnp.sum(dim * (1.0 + _LOG_2PI) + linalg.log_det(_jittered(covs)))
 
 
-def particle_entropy(trajectories: ArrayLike) -> jax.Array:
-    """Plug-in Gaussian entropy of smoothed trajectories (paper §VI-B).
+_ENTROPY_ESTIMATORS = ("markov", "marginal")
 
-    ``H = 1/2 sum_t log((2 pi e)^D |Sigma_t|)`` with ``Sigma_t = 1/M sum_m
-    (s^m_t - mu_t)(s^m_t - mu_t)^T`` and ``mu_t = 1/M sum_m s^m_t``.
+
+def _sample_moments(trajectories: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``1/M`` sample covariances ``(T+1, D, D)`` and lag-one ``Cov(s_{t+1}, s_t)`` ``(T, D, D)``."""
+    centered = trajectories - jnp.mean(trajectories, axis=0, keepdims=True)
+    covs = jnp.einsum("mtd,mte->tde", centered, centered) / trajectories.shape[0]
+    cross = jnp.einsum("mtd,mte->tde", centered[:, 1:], centered[:, :-1]) / trajectories.shape[0]
+    return linalg.symmetrize(covs), cross
+
+
+def _markov_entropy(covs, cross) -> jax.Array:
+    """``H(s_0) + sum_t H(s_{t+1} | s_t)`` of the Gaussian Markov chain with these moments.
+
+    The conditional covariance is the Schur complement ``Sigma_{t+1} -
+    C_t (Sigma_t + j I)^{-1} C_t^T`` (``_jittered``): the jitter keeps the
+    Cholesky solve finite when ``Sigma_t`` is near-singular, and it only
+    enlarges the complement, which therefore stays PSD up to round-off
+    (jittered again, and the robust log-det floors what round-off leaves).
+    """
+    dim = covs.shape[-1]
+    chol = linalg.cholesky(_jittered(covs[:-1]))
+    whitened = linalg.solve_lower(chol, jnp.swapaxes(cross, -1, -2))  # L_t^{-1} C_t^T
+    cond = linalg.symmetrize(covs[1:] - linalg.mm(jnp.swapaxes(whitened, -1, -2), whitened))
+    const = 0.5 * dim * (1.0 + _LOG_2PI)
+    log_dets = linalg.log_det(_jittered(covs[:1]))[0] + jnp.sum(linalg.log_det(_jittered(cond)))
+    return const * covs.shape[0] + 0.5 * log_dets
+
+
+def particle_entropy(trajectories: ArrayLike, estimator: str = "markov") -> jax.Array:
+    """Gaussian entropy estimate of sampled trajectories (paper §VI-B, and a Markov-chain fit).
+
+    ``"markov"`` (default): the entropy of the Gaussian Markov chain fitted to
+    the samples, ``H = 1/2 log|2 pi e Sigma_0| + 1/2 sum_t log|2 pi e (Sigma_{t+1}
+    - C_t Sigma_t^{-1} C_t^T)|`` with ``Sigma_t = 1/M sum_m (s^m_t - mu_t)(s^m_t -
+    mu_t)^T``, ``C_t = 1/M sum_m (s^m_{t+1} - mu_{t+1})(s^m_t - mu_t)^T`` and
+    ``mu_t = 1/M sum_m s^m_t``: the formula of ``gaussian_entropy`` on sample
+    moments, so it accounts for the dependence between time steps that the
+    Monte Carlo ``Q`` on the same trajectories sees. For samples of a Gaussian
+    Markov chain it is consistent for the joint entropy (its finite-``M`` bias
+    is that of the log-determinants of Wishart matrices: slightly negative).
+
+    ``"marginal"``: the paper's plug-in ``H = 1/2 sum_t log((2 pi e)^D
+    |Sigma_t|)``, a sum of marginal entropies, which ignores the temporal
+    dependence and so exceeds the joint entropy.
 
     Args:
       trajectories: ``(M, T+1, D)``.
+      estimator: ``"markov"`` or ``"marginal"`` (static).
 
     Returns:
       ``()``; very negative but finite for a collapsed sample (module comment).
     """
+    if estimator not in _ENTROPY_ESTIMATORS:
+        raise ValueError(f"estimator must be one of {_ENTROPY_ESTIMATORS}, got {estimator!r}")
     trajectories = _check_trajectories(trajectories)
-    centered = trajectories - jnp.mean(trajectories, axis=0, keepdims=True)
-    covs = jnp.einsum("mtd,mte->tde", centered, centered) / trajectories.shape[0]
-    return _plug_in_entropy(linalg.symmetrize(covs))
+    covs, cross = _sample_moments(trajectories)
+    if estimator == "marginal":
+        return _plug_in_entropy(covs)
+    return _markov_entropy(covs, cross)
 
 
 def weighted_particle_entropy(particles: ArrayLike, log_weights: ArrayLike) -> jax.Array:

@@ -1,4 +1,4 @@
-"""Particle ELBO terms: Monte Carlo Q and plug-in entropies against closed forms.
+"""Particle ELBO terms: Monte Carlo Q, the Markov-chain and plug-in entropies against closed forms.
 
 Tolerances: a Monte Carlo estimate is compared with its exact value at
 ``Z = 4.5`` standard errors (chance of a false failure per comparison below
@@ -15,7 +15,7 @@ import pytest
 from scipy import special
 
 from embrl_jax import extended_kalman_smoother, gaussian_expected_log_joint, log_joint, sample_gaussian_posterior
-from embrl_jax.elbo import particle_entropy, particle_expected_log_joint, weighted_particle_entropy
+from embrl_jax.elbo import gaussian_entropy, particle_entropy, particle_expected_log_joint, weighted_particle_entropy
 from embrl_jax.filters.particle import ancestral_paths, backward_simulation_smoother, bootstrap_particle_filter
 from tests.reference import kalman_reference, random_linear_model, simulate, to_ssm
 
@@ -134,12 +134,46 @@ def test_plug_in_entropy_matches_wishart_expectation(x64):
     chol = np.linalg.cholesky(REF.smooth_covs)
     eps = np.random.default_rng(3).normal(size=(m, T + 1, dim))
     samples = REF.smooth_means + np.einsum("tij,mtj->mti", chol, eps)
-    h = float(jax.jit(particle_entropy)(jnp.asarray(samples)))
+    h = float(jax.jit(particle_entropy, static_argnums=1)(jnp.asarray(samples), "marginal"))
     i = np.arange(dim)
     shift = dim * np.log(2 / m) + np.sum(special.digamma((m - 1 - i) / 2))
     expected = _gaussian_entropy_of_marginals(REF.smooth_covs) + 0.5 * (T + 1) * shift
     sd = 0.5 * np.sqrt((T + 1) * np.sum(special.polygamma(1, (m - 1 - i) / 2)))
     assert abs(h - expected) <= Z * sd
+
+
+def _wishart_log_det_shift(m, dim, dof):
+    """``E log|W / m| - log|Sigma|`` for ``W ~ Wishart(Sigma, dof)``."""
+    return dim * np.log(2 / m) + np.sum(special.digamma((dof - np.arange(dim)) / 2))
+
+
+@jax.jit
+def _markov_entropies(key):
+    ssm = to_ssm(MODEL, jnp.float64)
+    posterior, _ = _exact_posterior_q(ssm)
+
+    def one(k):
+        samples = sample_gaussian_posterior(k, posterior, 100)
+        return particle_entropy(samples), particle_entropy(samples, "marginal")
+
+    return gaussian_entropy(posterior), jax.vmap(one)(jax.random.split(key, 64))
+
+
+def test_markov_entropy_matches_gauss_markov_chain(x64):
+    # The exact smoothed posterior is a Gauss-Markov chain with entropy H (closed form).
+    # From M i.i.d. paths the estimator's log-determinants are those of Wishart
+    # matrices: M S_0 ~ W(P_0, M-1), and the residual scatter of regressing s_{t+1} on
+    # s_t (with intercept) ~ W(Sigma_{t+1|t}, M-1-D), so its expectation is exact:
+    #   E H^ = H + 1/2 [shift(M-1) + T shift(M-1-D)].
+    # The terms of one run are dependent; the standard error comes from 64 runs.
+    m, dim = 100, 2
+    exact, (markov, marginal) = jax.tree.map(np.asarray, _markov_entropies(jax.random.PRNGKey(8)))
+    expected = exact + 0.5 * (_wishart_log_det_shift(m, dim, m - 1) + T * _wishart_log_det_shift(m, dim, m - 1 - dim))
+    mean, se = _mean_and_se(markov)
+    assert abs(mean - expected) <= Z * se, (mean, expected, se)
+    assert abs(expected - exact) < 1.0, "the finite-M correction stays small"
+    # The paper's plug-in sums marginal entropies: far above the joint entropy here.
+    assert marginal.mean() - exact > 10.0 * se + 1.0
 
 
 def test_weighted_estimates_equal_repeated_samples(x64):
@@ -157,7 +191,7 @@ def test_weighted_estimates_equal_repeated_samples(x64):
             particle_expected_log_joint(ssm, paths, OBSERVATIONS, ACTIONS, log_weights=log_w),
             particle_expected_log_joint(ssm, repeated, OBSERVATIONS, ACTIONS),
             weighted_particle_entropy(particles, jnp.broadcast_to(log_w, (T + 1, 6))),
-            particle_entropy(repeated),
+            particle_entropy(repeated, "marginal"),
         )
 
     q_w, q_rep, h_w, h_rep = both(paths, log_w, repeated)
@@ -223,13 +257,15 @@ def test_degenerate_samples_stay_finite():
             # One trajectory (M = 1): the sample covariances are 0 and the robust
             # Cholesky floors them, so the entropy is very negative but finite.
             particle_entropy(paths[1:2]),
+            particle_entropy(paths[1:2], "marginal"),
             weighted_particle_entropy(particles, one_hot),
             # A zero-weight sample whose log joint is NaN does not poison the weighted Q.
             particle_expected_log_joint(ssm, paths, OBS32, ACT32, log_weights=weights),
         )
 
-    h_one, h_one_hot, q = map(float, terms(particles, paths))
+    h_one, h_one_marginal, h_one_hot, q = map(float, terms(particles, paths))
     assert np.isfinite(h_one) and h_one < -100.0
+    assert np.isfinite(h_one_marginal) and h_one_marginal < -100.0
     assert np.isfinite(h_one_hot) and h_one_hot < -100.0
     assert np.isfinite(q)
 
@@ -243,6 +279,7 @@ def test_bad_arguments_raise_naming_them():
             lambda: particle_expected_log_joint(ssm, jnp.zeros((3, T + 1, 2)), OBS32, ACT32, log_weights=jnp.zeros(4)),
         ),
         ("trajectories", lambda: particle_entropy(jnp.zeros((T + 1, 2)))),
+        ("estimator", lambda: particle_entropy(jnp.zeros((3, T + 1, 2)), "joint")),
         ("particles", lambda: weighted_particle_entropy(jnp.zeros((T + 1, 2)), jnp.zeros(T + 1))),
         ("log_weights", lambda: weighted_particle_entropy(jnp.zeros((T + 1, 4, 2)), jnp.zeros((T + 1, 3)))),
     ]
