@@ -42,7 +42,7 @@ class Steps(NamedTuple):
 
 
 class LossInfo(NamedTuple):
-    """Diagnostics of one loss evaluation (scalars, batch means)."""
+    """Diagnostics of one loss evaluation (scalars, batch means; world-model terms as ``WorldModelInfo``)."""
 
     world_model_loss: jax.Array  # scaled rec + rew + con + dyn + rep
     rec: jax.Array
@@ -95,6 +95,97 @@ def observe(
     return jax.tree.map(swap, latents), swap(logits), tokens
 
 
+class WorldModelInfo(NamedTuple):
+    """The world model's loss terms (scalars, batch means, unscaled except the total)."""
+
+    world_model_loss: jax.Array  # scaled rec + rew + con + dyn + rep
+    rec: jax.Array
+    rew: jax.Array
+    con: jax.Array
+    dyn: jax.Array
+    rep: jax.Array
+
+
+def world_model_loss(
+    params: nets.Params, key: jax.Array, steps: Steps, config: DreamerConfig
+) -> tuple[jax.Array, tuple[nets.Latent, WorldModelInfo]]:
+    """The world model's loss ``rec + rew + con + dyn + 0.1 rep`` (batch means).
+
+    Per step: ``rec = sum_o (dec - symlog(o))^2`` (NaN entries of ``o``
+    excluded), ``rew`` the twohot cross-entropy of the reward, ``con`` the
+    Bernoulli log-loss of ``(1 - is_terminal)(1 - 1/horizon)``, ``dyn`` and
+    ``rep`` from ``ops.kl_balance_losses``; every head sees the posterior
+    feature with gradients into the RSSM.
+
+    Args:
+      params: all parameters.
+      key: PRNG key of the posterior samples.
+      steps: the batch ``(B, L)``.
+      config: settings.
+
+    Returns:
+      ``(loss (), (posterior latents (B, L, ...), WorldModelInfo))``.
+    """
+    c = config
+    bins = ops.symexp_bins(c.bins)
+    latents, post_logits, _ = observe(key, params, steps, c)
+    feat = nets.features(latents)
+    prior = nets.prior_logits(params, latents.deter, c)
+    dyn, rep = ops.kl_balance_losses(post_logits, prior, c.free_nats, c.unimix)
+    target = ops.symlog(steps.observation)
+    seen = ~jnp.isnan(target)
+    err = jnp.where(seen, nets.decode(params, feat) - jnp.where(seen, target, 0.0), 0.0)
+    rec = jnp.sum(err**2, -1)
+    rew = ops.twohot_loss(nets.reward_logits(params, feat), steps.reward, bins)
+    con_target = (1.0 - steps.is_terminal.astype(feat.dtype)) * c.discount
+    con_logit = nets.cont_logit(params, feat)
+    con = -(con_target * jax.nn.log_sigmoid(con_logit) + (1.0 - con_target) * jax.nn.log_sigmoid(-con_logit))
+    loss = (
+        c.scale_rec * rec.mean()
+        + c.scale_rew * rew.mean()
+        + c.scale_con * con.mean()
+        + c.scale_dyn * dyn.mean()
+        + c.scale_rep * rep.mean()
+    )
+    info = WorldModelInfo(loss, rec.mean(), rew.mean(), con.mean(), dyn.mean(), rep.mean())
+    return loss, (latents, info)
+
+
+def open_loop_rewards(
+    key: jax.Array, params: nets.Params, steps: Steps, context: int, config: DreamerConfig
+) -> jax.Array:
+    """Rewards predicted open loop: filter ``context`` steps, then run the prior on the recorded actions.
+
+    Args:
+      key: PRNG key.
+      params: all parameters.
+      steps: ``(B, L)`` sequences; ``steps.prev_action[:, t]`` is the action leading to step ``t``.
+      context: ``1 <= context < L`` observed steps.
+      config: settings.
+
+    Returns:
+      ``(B, L - context)`` predicted rewards (twohot means) for steps ``context..L-1``.
+    """
+    key_obs, key_img = jax.random.split(key)
+    head = jax.tree.map(lambda x: x[:, :context], steps)
+    latents, _, _ = observe(key_obs, params, head, config)
+    last = jax.tree.map(lambda x: x[:, -1], latents)
+    actions = jnp.swapaxes(steps.prev_action[:, context:], 0, 1)
+
+    def _step(latent, inputs):
+        """A prior step on the recorded action."""
+        key_t, action = inputs
+        latent, _ = nets.imagine_step(key_t, params, latent, action, config)
+        return latent, latent
+
+    keys = jax.random.split(key_img, actions.shape[0])
+    _, imagined = jax.lax.scan(_step, last, (keys, actions))
+    feat = nets.features(imagined)
+    rewards = ops.twohot_mean(nets.reward_logits(params, feat), ops.symexp_bins(config.bins))
+    return jnp.swapaxes(rewards, 0, 1)
+
+
+
 def imagine(
     key: jax.Array, params: nets.Params, start: nets.Latent, horizon: int, config: DreamerConfig
 ) -> tuple[nets.Latent, jax.Array]:
@@ -145,10 +236,7 @@ def loss_fn(
 ) -> tuple[jax.Array, tuple[ops.PercentileNorm, LossInfo]]:
     """The total DreamerV3 loss on one batch and the updated return normalizer.
 
-    World model (per step, batch mean): ``rec = sum_o (dec - symlog(o))^2``
-    (NaN entries of ``o`` excluded), ``rew`` the twohot cross-entropy of the
-    reward, ``con`` the Bernoulli log-loss of ``(1 - is_terminal)(1 - 1/horizon)``,
-    ``dyn``/``rep`` from ``ops.kl_balance_losses``.
+    World model: ``world_model_loss``.
 
     Actor-critic: from every posterior state (stop-gradient) the actor
     imagines ``H = imag_length`` steps; with predicted rewards ``r``,
@@ -179,27 +267,8 @@ def loss_fn(
     bins = ops.symexp_bins(c.bins)
     key_obs, key_img = jax.random.split(key)
     batch, length = steps.reward.shape
-    latents, post_logits, _ = observe(key_obs, params, steps, c)
+    wm_loss, (latents, wm_info) = world_model_loss(params, key_obs, steps, c)
     feat = nets.features(latents)
-
-    # World model.
-    prior = nets.prior_logits(params, latents.deter, c)
-    dyn, rep = ops.kl_balance_losses(post_logits, prior, c.free_nats, c.unimix)
-    target = ops.symlog(steps.observation)
-    seen = ~jnp.isnan(target)
-    err = jnp.where(seen, nets.decode(params, feat) - jnp.where(seen, target, 0.0), 0.0)
-    rec = jnp.sum(err**2, -1)
-    rew = ops.twohot_loss(nets.reward_logits(params, feat), steps.reward, bins)
-    con_target = (1.0 - steps.is_terminal.astype(feat.dtype)) * c.discount
-    con_logit = nets.cont_logit(params, feat)
-    con = -(con_target * jax.nn.log_sigmoid(con_logit) + (1.0 - con_target) * jax.nn.log_sigmoid(-con_logit))
-    wm_loss = (
-        c.scale_rec * rec.mean()
-        + c.scale_rew * rew.mean()
-        + c.scale_con * con.mean()
-        + c.scale_dyn * dyn.mean()
-        + c.scale_rep * rep.mean()
-    )
 
     # Imagination from every posterior state.
     start = jax.tree.map(lambda x: sg(x.reshape((batch * length,) + x.shape[2:])), latents)
@@ -237,12 +306,7 @@ def loss_fn(
 
     loss = wm_loss + c.scale_policy * policy.mean() + c.scale_value * value.mean() + c.scale_repval * repval.mean()
     info = LossInfo(
-        world_model_loss=wm_loss,
-        rec=rec.mean(),
-        rew=rew.mean(),
-        con=con.mean(),
-        dyn=dyn.mean(),
-        rep=rep.mean(),
+        **wm_info._asdict(),
         policy=policy.mean(),
         value=value.mean(),
         repval=repval.mean(),

@@ -69,7 +69,7 @@ def dreamer_optimizer(
         if params is None and agc:
             raise ValueError("dreamer_optimizer needs params for adaptive gradient clipping")
         count = optax.safe_int32_increment(state.count)
-        step = count.astype(jnp.float32)
+        step = count.astype(jnp.zeros(()).dtype)  # float64 under x64
 
         def _clip(grad, param):
             grad_norm = jnp.linalg.norm(grad.ravel())
