@@ -154,3 +154,169 @@ def reward_fn(params) -> Callable:
     """The learned reward ``r(s, a, s') -> ()``."""
     module = RewardMLP(_hidden_widths(params))
     return lambda s, a, s_next: module.apply(params, s, a, s_next)
+
+
+# ---------------------------------------------------------------------------
+# ROR's recurrent observation model (paper §VII: OR with an LSTM in place of
+# the feed-forward model).
+
+
+class LSTMCarry(NamedTuple):
+    """The LSTM's recurrent state after ``o_0..o_t`` and ``a_0..a_{t-1}``."""
+
+    cell: jax.Array  # (H,) c_t
+    hidden: jax.Array  # (H,) h_t
+
+
+class RecurrentObservationModel(nn.Module):
+    """ROR's model: an LSTM over the observation-action history and a one-step observation head.
+
+    ``update(carry_{t-1}, a_{t-1}, o_t) -> carry_t`` feeds ``[a_{t-1}, o_t]``
+    to an ``nn.OptimizedLSTMCell`` of ``cell_size`` units (``a_{-1} = 0`` and
+    the zero carry at an episode's start); ``predict(carry_t, o_t, a_t)`` is
+    the mean of ``o_{t+1}``, ``o_t + head([h_t, o_t], a_t)``, with ``head``
+    OR's ``ResidualMLP`` (zero output layer). The head is OR's model with the
+    LSTM output as an extra input, so the initial model is OR's initial
+    identity map and ROR can represent everything OR can.
+    """
+
+    obs_dim: int
+    cell_size: int = 64
+    hidden: Sequence[int] = (64, 64)
+
+    def setup(self):
+        self.cell = nn.OptimizedLSTMCell(self.cell_size)
+        self.head = ResidualMLP(self.obs_dim, tuple(self.hidden))
+
+    def update(self, carry: LSTMCarry, action: jax.Array, observation: jax.Array) -> LSTMCarry:
+        """``carry_t`` from ``carry_{t-1}``, ``a_{t-1} (A,)`` and ``o_t (O,)``."""
+        (cell, hidden), _ = self.cell((carry.cell, carry.hidden), jnp.concatenate([action, observation], axis=-1))
+        return LSTMCarry(cell, hidden)
+
+    def predict(self, carry: LSTMCarry, observation: jax.Array, action: jax.Array) -> jax.Array:
+        """The mean of ``o_{t+1}`` from ``carry_t``, ``o_t (O,)`` and ``a_t (A,)``; ``(O,)``."""
+        return observation + self.head(jnp.concatenate([carry.hidden, observation], axis=-1), action)
+
+    def __call__(self, carry: LSTMCarry, observation: jax.Array, action: jax.Array):
+        """One prediction and the update with it (used to create all parameters)."""
+        mean = self.predict(carry, observation, action)
+        return self.update(carry, action, mean), mean
+
+
+class RecurrentObservationFns(NamedTuple):
+    """ROR's model as pure functions of one time step (holds callables: pass it by closure)."""
+
+    zero_carry: LSTMCarry  # (H,) zeros, the carry before an episode's first observation
+    no_action: jax.Array  # (A,) zeros, the a_{-1} consumed with o_0
+    update: Callable[[LSTMCarry, jax.Array, jax.Array], LSTMCarry]  # carry_{t-1}, a_{t-1} (A,), o_t (O,) -> carry_t
+    predict: Callable[[LSTMCarry, jax.Array, jax.Array], jax.Array]  # carry_t, o_t (O,), a_t (A,) -> (O,) mean of o_{t+1}
+    noise_std: jax.Array  # (O,) standard deviation of o_{t+1} around the mean
+
+
+def init_recurrent_observation(
+    key: jax.Array,
+    obs_dim: int,
+    action_dim: int,
+    cell_size: int = 64,
+    hidden: Sequence[int] = (64, 64),
+    init_noise: float = 0.1,
+) -> DynamicsParams:
+    """Initial ROR model parameters: identity mean map, prediction noise ``init_noise * I``.
+
+    The parameters reuse ``DynamicsParams`` so that they take the dynamics
+    optimizer of every other method unchanged: ``net`` holds the
+    ``RecurrentObservationModel`` variables, ``chol_raw`` the log standard
+    deviations of the (diagonal) prediction noise on its diagonal; its
+    off-diagonal entries stay zero (they get no gradient).
+
+    Args:
+      key: PRNG key.
+      obs_dim: ``O``.
+      action_dim: ``A``.
+      cell_size: LSTM units ``H``.
+      hidden: hidden widths of the observation head.
+      init_noise: the initial prediction noise variance.
+
+    Returns:
+      ``DynamicsParams``.
+    """
+    if init_noise <= 0:
+        raise ValueError(f"init_noise must be positive, got {init_noise}")
+    if not isinstance(cell_size, int) or cell_size <= 0:
+        raise ValueError(f"cell_size must be a positive int, got {cell_size!r}")
+    module = RecurrentObservationModel(obs_dim, cell_size, tuple(hidden))
+    zero = LSTMCarry(jnp.zeros(cell_size), jnp.zeros(cell_size))
+    net = module.init(key, zero, jnp.zeros(obs_dim), jnp.zeros(action_dim))
+    return DynamicsParams(net, 0.5 * jnp.log(init_noise) * jnp.eye(obs_dim))
+
+
+def recurrent_observation_fns(params: DynamicsParams) -> RecurrentObservationFns:
+    """The ROR model of ``params`` as per-step functions (sizes read off the parameter shapes)."""
+    layers = params.net["params"]
+    cell_size = int(layers["cell"]["hi"]["kernel"].shape[-1])
+    module = RecurrentObservationModel(
+        params.chol_raw.shape[-1], cell_size, _hidden_widths({"params": layers["head"]})
+    )
+    dtype = jnp.result_type(params.chol_raw)
+    obs_dim = params.chol_raw.shape[-1]
+    action_dim = int(layers["cell"]["ii"]["kernel"].shape[0]) - obs_dim
+
+    def update(carry, action, observation):
+        return module.apply(params.net, carry, action, observation, method=RecurrentObservationModel.update)
+
+    def predict(carry, observation, action):
+        return module.apply(params.net, carry, observation, action, method=RecurrentObservationModel.predict)
+
+    zero = jnp.zeros(cell_size, dtype)
+    return RecurrentObservationFns(
+        zero_carry=LSTMCarry(zero, zero),
+        no_action=jnp.zeros(action_dim, dtype),
+        update=update,
+        predict=predict,
+        noise_std=jnp.exp(jnp.diagonal(params.chol_raw)),
+    )
+
+
+class RecurrentPass(NamedTuple):
+    """The ROR model run along one recorded episode."""
+
+    carries: LSTMCarry  # (T+1, H) each: carry_t after o_0..o_t
+    observations: jax.Array  # (T+1, O) what the LSTM consumed: o_t, or its own prediction where o_t is missing
+    means: jax.Array  # (T, O) one-step predictions of o_{t+1} from carry_t, o_t, a_t
+
+
+def recurrent_pass(
+    params: DynamicsParams, observations: jax.Array, actions: jax.Array, fill: jax.Array
+) -> RecurrentPass:
+    """Runs the ROR model over one episode from the zero carry (one ``lax.scan``).
+
+    A missing observation (a row with any NaN) is replaced by the model's own
+    prediction of it (``fill`` for a missing ``o_0``), so the LSTM consumes
+    the same kind of input in training, inside the model MDP (its sampled
+    predictions) and on the true system.
+
+    Args:
+      params: ROR parameters.
+      observations: ``(T+1, O)``, NaN rows missing.
+      actions: ``(T, A)``.
+      fill: ``(O,)`` stand-in for a missing first observation (its mean).
+
+    Returns:
+      ``RecurrentPass``.
+    """
+    fns = recurrent_observation_fns(params)
+    first = jnp.where(jnp.all(jnp.isfinite(observations[0])), observations[0], fill)
+    carry0 = fns.update(fns.zero_carry, fns.no_action, first)
+
+    def _step(carry, inputs):
+        """Predicts ``o_{t+1}``, then consumes it (or the prediction where it is missing)."""
+        lstm, observation = carry
+        action, next_obs = inputs
+        mean = fns.predict(lstm, observation, action)
+        consumed = jnp.where(jnp.all(jnp.isfinite(next_obs)), next_obs, mean)
+        lstm = fns.update(lstm, action, consumed)
+        return (lstm, consumed), (lstm, consumed, mean)
+
+    _, (carries, consumed, means) = jax.lax.scan(_step, (carry0, first), (actions, observations[1:]))
+    carries = jax.tree_util.tree_map(lambda x0, xs: jnp.concatenate([x0[None], xs]), carry0, carries)
+    return RecurrentPass(carries, jnp.concatenate([first[None], consumed]), means)

@@ -42,6 +42,19 @@ What a learner may know:
   ``observation_log_prob`` instead; ``obs_dim`` (16) is the size of one padded
   observation, not of ``h``.
 
+For the observation-regression baselines (OR, ROR), which regress a
+fixed-size vector, ``encode_observation`` maps a detection list to ``(24,)``:
+the present detections sorted by bearing (right to left), then the padded
+slots, each slot ``[forward, left, present]`` with zeros for a padded one.
+This is fair to them: the row order is random and carries no information,
+so regressing on it would ask a model to predict noise; sorting by a fixed
+rule makes the encoding a function of the *set* of detections, which loses
+nothing the observation holds (the set is recovered from it exactly), and
+the presence flags keep "no detection" apart from a detection at the origin.
+Sorting by bearing keeps a landmark in the same slot while the robot moves
+until another one enters, leaves or passes it in bearing, so successive
+encodings change smoothly most of the time. The encoding is ours.
+
 Reward: progress toward the target minus a soft collision penalty,
 ``r = ||p - goal|| - ||p' - goal|| - obstacle_cost sigmoid((rho -
 ||p' - c||) / softness)``; walking straight ahead crosses the obstacle.
@@ -114,6 +127,7 @@ class LandmarkNav(GaussianTask):
     obs_noise: float = 0.04
 
     max_detections: ClassVar[int] = 8
+    encoded_obs_dim: ClassVar[int] = 3 * 8  # encode_observation: [forward, left, present] per detection slot
     num_landmarks: ClassVar[int] = len(FIELD_LANDMARKS)
     state_dim: ClassVar[int] = 3
     obs_dim: ClassVar[int] = 16
@@ -213,6 +227,28 @@ class LandmarkNav(GaussianTask):
     def observe(self, key: jax.Array, state: jax.Array) -> jax.Array:
         """Samples the padded, unlabelled detection list; ``(3,) -> (8, 2)``."""
         return self.detect(key, state)[0]
+
+    def encode_observation(self, observation: jax.Array) -> jax.Array:
+        """The fixed-size encoding of a detection list for regression baselines; ``(8, 2) -> (24,)``.
+
+        Present detections sorted by bearing ``atan2(left, forward)``
+        (ascending: right to left), then the padded rows; each slot is
+        ``[forward, left, 1]`` for a detection and ``[0, 0, 0]`` for padding.
+        Invariant to the order of the rows (see the module docstring for why
+        this encoding is fair to the baselines). Never NaN.
+
+        Args:
+          observation: ``(8, 2)``, NaN rows absent.
+        """
+        observation = jnp.asarray(observation)
+        if observation.shape != self.obs_shape:
+            raise ValueError(f"LandmarkNav: observation must have shape {self.obs_shape}, got {observation.shape}")
+        present = jnp.all(jnp.isfinite(observation), axis=-1)
+        detections = jnp.where(present[:, None], observation, 0.0)
+        bearing = jnp.arctan2(detections[:, 1], detections[:, 0])
+        order = jnp.argsort(jnp.where(present, bearing, jnp.inf), stable=True)
+        slots = jnp.concatenate([detections[order], present[order][:, None].astype(detections.dtype)], axis=-1)
+        return slots.reshape(-1)
 
     def observation_log_prob(self, state: jax.Array, observation: jax.Array) -> jax.Array:
         """Maximum-likelihood data association log-density ``log p(o | s)``; ``()``.

@@ -60,3 +60,25 @@ def test_observation_log_prob_matches_reference_and_vmaps_over_particles():
     np.testing.assert_array_equal(values[-1], 0.0)
     # The true state explains its own detections better than the average perturbed particle.
     assert np.all(values[:-1, 0] > values[:-1, 1:].mean(axis=1))
+
+
+def test_encoding_is_order_free_and_keeps_the_detections():
+    env = envs.make("landmark_nav")
+    encode = jax.jit(env.encode_observation)
+    observation = env.observe(jax.random.PRNGKey(3), env.init(jax.random.PRNGKey(2)))
+    present = np.all(np.isfinite(np.asarray(observation)), axis=-1)
+    assert 0 < present.sum() < env.max_detections  # detections and padding both exercised
+    code = np.asarray(encode(observation))
+    assert code.shape == (env.encoded_obs_dim,) and np.all(np.isfinite(code))
+    for seed in range(3):
+        shuffled = jax.random.permutation(jax.random.PRNGKey(seed), observation, axis=0)
+        np.testing.assert_array_equal(np.asarray(encode(shuffled)), code)
+    slots = code.reshape(env.max_detections, 3)
+    k = int(present.sum())
+    np.testing.assert_array_equal(slots[:, 2], [1.0] * k + [0.0] * (env.max_detections - k))
+    np.testing.assert_array_equal(slots[k:], 0.0)
+    bearings = np.arctan2(slots[:k, 1], slots[:k, 0])
+    assert np.all(np.diff(bearings) >= 0)
+    # The set of detections is recovered exactly.
+    found = {tuple(row) for row in slots[:k, :2]}
+    assert found == {tuple(row) for row in np.asarray(observation)[present]}
