@@ -56,7 +56,7 @@ def symexp_bins(num_bins: int, limit: float = 20.0) -> np.ndarray:
     of 0 (as the official head builds them, so that both halves mirror
     exactly). Float32 NumPy, so it is a constant under ``jit``.
 
-    >>> symexp_bins(5, 2.0).round(3).tolist()
+    >>> [round(float(b), 3) for b in symexp_bins(5, 2.0)]
     [-6.389, -1.718, 0.0, 1.718, 6.389]
     """
     if num_bins < 2:

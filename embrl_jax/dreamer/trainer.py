@@ -46,7 +46,7 @@ class Episode(NamedTuple):
     """One episode as stored in replay (DESIGN.md's layout)."""
 
     observations: jax.Array  # (T+1, O)
-    actions: jax.Array  # (T, A) the actor's actions, clipped to [-1, 1]
+    actions: jax.Array  # (T, A) the actor's actions (sampled, then clipped to [-1, 1])
     rewards: jax.Array  # (T,) r(s_t, a_t, s_{t+1})
 
 
@@ -144,10 +144,20 @@ def sample_steps(
     flat = offset[:, None] + jnp.arange(length)[None, :]
     episode = (first_episode[:, None] + flat // per_episode) % size
     position = flat % per_episode
-    steps = dreamer_agent.steps_from_episodes(data.observations, data.actions, data.rewards)
-    steps = jax.tree.map(lambda x: x[episode, position], steps)
+    # Step t holds a_{t-1} and r_{t-1} (zero at an episode's start).
+    before = jnp.maximum(position - 1, 0)
+    started = position > 0
+    prev_action = jnp.where(started[..., None], data.actions[episode, before], 0.0)
+    reward = jnp.where(started, data.rewards[episode, before], 0.0)
     start = jnp.broadcast_to(jnp.asarray(np.arange(length) == 0)[None, :], (batch_size, length))
-    return steps._replace(is_first=steps.is_first | start)
+    return dreamer_agent.Steps(
+        observation=data.observations[episode, position],
+        prev_action=prev_action,
+        reward=reward,
+        is_first=(position == 0) | start,
+        is_last=position == per_episode - 1,
+        is_terminal=jnp.zeros((batch_size, length), bool),
+    )
 
 
 def updates_bound(env_steps_per_outer_step: int, config: DreamerConfig) -> int:
@@ -177,10 +187,13 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
 
     >>> import jax, envs
     >>> from embrl_jax.dreamer import make_dreamer_trainer, tiny_config
-    >>> trainer = make_dreamer_trainer(envs.make("pendulum", horizon=4), tiny_config(num_outer_steps=1))
-    >>> state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
-    >>> metrics.eval_return.shape, int(metrics.env_steps[0])
-    ((1,), 4)
+    >>> trainer = make_dreamer_trainer(envs.make("pendulum"), tiny_config())
+    >>> state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    >>> int(state.env_steps), state.buffer.capacity, state.buffer.data.observations.shape
+    (0, 8, (8, 101, 2))
+
+    ``jax.jit(jax.vmap(trainer.train))(jax.random.split(key, num_seeds))``
+    runs seeds side by side (the metrics get a leading seed axis).
     """
     if not isinstance(config, DreamerConfig):
         raise ValueError(f"config must be a DreamerConfig, got {type(config).__name__}")

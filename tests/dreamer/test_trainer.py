@@ -3,11 +3,13 @@
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import envs
-from embrl_jax.dreamer import DreamerConfig, make_dreamer_trainer, tiny_config
+from embrl_jax import buffer as replay
+from embrl_jax.dreamer import DreamerConfig, Episode, make_dreamer_trainer, sample_steps, tiny_config
 from embrl_jax.train import Metrics
 
 _HORIZON = 10
@@ -96,3 +98,29 @@ def test_make_dreamer_trainer_rejects_non_vector_observations_and_bad_configs():
         make_dreamer_trainer(envs.make("landmark_nav"), tiny_config())
     with pytest.raises(ValueError, match="DreamerConfig"):
         make_dreamer_trainer(envs.make("pendulum"), {"deter": 8})
+
+
+def test_sample_steps_runs_on_into_the_next_episode_with_the_replay_layout():
+    horizon, num_episodes, length = 3, 3, 7
+    # Observation (episode, position) identifies each stored step.
+    grid = np.stack(np.meshgrid(np.arange(num_episodes), np.arange(horizon + 1), indexing="ij"), -1)
+    actions = 10.0 * grid[:, 1:, :1] + grid[:, 1:, 1:2] - 1.0  # a_t = 10 e + t
+    rewards = 100.0 * grid[:, 1:, 0] + grid[:, 1:, 1] - 1.0  # r_t = 100 e + t
+    buffer = replay.buffer_init(
+        Episode(jnp.zeros((horizon + 1, 2)), jnp.zeros((horizon, 1)), jnp.zeros(horizon)), capacity=4
+    )
+    buffer = replay.buffer_add(buffer, Episode(jnp.asarray(grid, float), jnp.asarray(actions), jnp.asarray(rewards)))
+    steps = jax.jit(sample_steps, static_argnums=(2, 3))(jax.random.PRNGKey(0), buffer, 16, length)
+    episode = np.asarray(steps.observation[..., 0]).astype(int)
+    position = np.asarray(steps.observation[..., 1]).astype(int)
+    assert set(episode.ravel()) <= set(range(num_episodes))
+    # Consecutive steps follow the stream of stored episodes (slot e+1 after slot e, wrapping).
+    flat = episode * (horizon + 1) + position
+    np.testing.assert_array_equal(np.diff(flat, axis=1) % (num_episodes * (horizon + 1)), 1)
+    started = position > 0
+    np.testing.assert_array_equal(steps.prev_action[..., 0], np.where(started, 10 * episode + position - 1, 0))
+    np.testing.assert_array_equal(steps.reward, np.where(started, 100 * episode + position - 1, 0))
+    first = (position == 0) | (np.arange(length) == 0)[None, :]
+    np.testing.assert_array_equal(steps.is_first, first)
+    np.testing.assert_array_equal(steps.is_last, position == horizon)
+    assert np.any(first[:, 1:]), "some sequence should cross an episode boundary"
