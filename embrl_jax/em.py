@@ -8,19 +8,25 @@ One *model-learning step* takes a batch of B trajectories and runs up to
                 per trajectory, keep the posterior (filtered or smoothed)
                 with the higher ELBO under the learned Q_phi (§V-C)
         for j in M-steps:                         # while this iteration is active
-            phi' = optax step on -Q(q, phi)
-            accept iff Q(q, phi') - Q(q, phi) >= -eps (§V-B)
+            phi' = optax step on -Q(q', phi)       # q' this iteration's posterior
+            j == 0: accept iff F(q', phi') - F(q, phi) >= -eps (§V-B), (q, phi)
+                    the previous iteration's posterior and final parameters
+            j > 0:  accept iff Q(q', phi') - Q(q', phi) >= -eps (H(q') is fixed)
             on rejection: j == 0 (right after an E-step) ends the batch;
                           j > 0 (after accepted updates) goes to the next E-step
 
-All of it is masked ``lax.scan``/``lax.cond`` (no Python control flow on
-traced values), so a step jit-compiles once and ``jax.vmap``s over seeds.
+``gated_update`` (one step, ``MStepState`` -> ``MStepState, MStepInfo``) and
+``gated_m_steps`` (the loop on one posterior) are the M-step; the EM
+iterations are a scan over them. All of it is masked ``lax.scan``/``lax.cond``
+(no Python control flow on traced values), so a step jit-compiles once and
+``jax.vmap``s over seeds.
 
 Our reading of two points the paper leaves open, both documented in
-``EMConfig``: gating compares the batch mean of the per-trajectory ``Q``
-(nats per trajectory), and "the first EM iteration on each batch is always
-performed" means the first E-step and the first gated M-step always run (a
-rejected first M-step then leaves the model unchanged and ends the batch).
+``EMConfig``: gating compares batch means of the per-trajectory ``F`` and
+``Q`` (nats per trajectory), and "the first EM iteration on each batch is
+always performed" means the first E-step and the first gated M-step always
+run; with no previous F on the batch that M-step is gated on Q (a rejection
+then leaves the model unchanged and ends the batch).
 
 Also here: prior-assisted E-steps (§V-F), reward-model learning on posterior
 means, and the baselines' model learners (TSR on true states, OR on
@@ -30,6 +36,7 @@ observations) on the same model class and optimizer.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -51,6 +58,7 @@ from embrl_jax.ssm import GaussianSSM
 _ESTIMATORS = ("pf", "ekf")
 _SMOOTHERS = ("backward", "ancestors")
 _INFLATIONS = ("offset", "scale")
+_ENTROPY_ESTIMATORS = ("markov", "marginal")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,6 +108,11 @@ class EMConfig:
         contraction of Q_phi (see noise_offset) still reaches the truth.
       min_noise: floor on the learned Q_phi diagonal (variance); keeps the
         filter's noise from collapsing onto model error (paper §VIII).
+      known_noise: fix Q_phi to the task's transition covariance (its
+        ``transition_cov``, or ``true_ssm().transition_cov``) instead of
+        learning it; the network is still learned, and the E-step still
+        filters with the inflated Q_hat built from it. False (learned, as in
+        the paper). The noise floor does not apply to a known noise.
       inflation: ``"offset"`` (Q_hat = Q_phi + noise_offset I) or ``"scale"``
         (Q_hat = s_k Q_phi, s_k = 1 + (noise_scale - 1) noise_scale_decay^k
         after k model-learning steps).
@@ -117,7 +130,12 @@ class EMConfig:
         EM iteration. On diff_drive (EK-EMBRL, 32 trajectories in one
         batch, weight decay 3) scale 4 drove Q_phi from 1e-2 to 0.14 in 40
         steps; the offset form does not compound.
-      gate_updates: evidence-gated optimization on/off (off: plain EM).
+      gate_updates: evidence-gated optimization on/off (off: plain EM). The
+        first M-step after an E-step is accepted iff F(q', phi') - F(q, phi)
+        >= -eps, (q, phi) the previous posteriors and parameters on this
+        batch; later M-steps on the same q' iff Q(q', phi') - Q(q', phi) >=
+        -eps (the entropy is constant). The first EM iteration of a batch has
+        no previous F: its first M-step is gated on Q.
       gate_tolerance: eps, in nats per trajectory (Monte Carlo Q is noisy).
       gate_steps: gate only during the first K model-learning steps (None:
         always).
@@ -125,9 +143,25 @@ class EMConfig:
       gate_smoothing_steps: select only during the first K model-learning
         steps, smoothed afterwards (None: always select). 10, as §V-C
         suggests: early on the model is poor and smoothing can propagate its
-        errors; later the smoother is the better posterior. (With particles
-        the paper's plug-in entropies favour the filter, whose marginals are
-        wider, so selecting forever would rarely smooth.)
+        errors; later the smoother is the better posterior.
+      entropy_estimator: the particle E-step's entropy estimate H(q), the
+        same for both candidates of the evidence-gated smoothing: ``"markov"``
+        (a Gaussian Markov chain fitted to the M paths, the filtered
+        candidate's on its ancestor-traced paths, the ones its Q is computed
+        on) or ``"marginal"`` (the paper's plug-in sum of marginal entropies,
+        the filtered candidate's on the filter's weighted particles). The
+        plug-in ignores temporal dependence, and the filter's marginals are
+        wider than the smoother's, so it favours the filter. Measured on
+        pendulum (32 random-action trajectories of 100 steps, N = 256, M =
+        32; ``python -m tests.test_em_pendulum_gate``), with the true model:
+        the EKF picks the smoothed posterior on 32 of 32, "markov" on 32 of
+        32 (agreeing 32/32), "marginal" on 0 of 32. With f off by a constant
+        drift d per step (both components), the EKF moves to the filter only
+        at large d (smoothed on 32/32 up to d = 0.1, 7/32 at d = 0.3, 0/32 at
+        d = 1), while "markov" keeps the smoother (32/32 at every d): a wrong
+        model makes the filter resample hard, its ancestor-traced paths
+        collapse onto few early states, and their fitted entropy falls far
+        below the smoother's. "marginal" picks the filter at every d.
       prior_steps: during the first K model-learning steps the first E-step
         of each batch uses the prior transition model (§V-F).
       reward_steps: Adam steps on the reward model per model-learning step
@@ -150,6 +184,7 @@ class EMConfig:
     hidden: tuple[int, ...] = (64, 64)
     init_noise: float = 0.01
     min_noise: float = 1e-6
+    known_noise: bool = False
     inflation: str = "offset"
     noise_offset: float = 1e-3
     noise_offset_decay: float = 0.9
@@ -160,6 +195,7 @@ class EMConfig:
     gate_steps: int | None = None
     gate_smoothing: bool = True
     gate_smoothing_steps: int | None = 10
+    entropy_estimator: str = "markov"
     prior_steps: int = 0
     reward_steps: int = 50
     reward_learning_rate: float = 3e-3
@@ -168,6 +204,9 @@ class EMConfig:
         _choice("estimator", self.estimator, _ESTIMATORS)
         _choice("particle_smoother", self.particle_smoother, _SMOOTHERS)
         _choice("inflation", self.inflation, _INFLATIONS)
+        _choice("entropy_estimator", self.entropy_estimator, _ENTROPY_ESTIMATORS)
+        if not isinstance(self.known_noise, bool):
+            raise ValueError(f"EMConfig.known_noise must be a bool, got {self.known_noise!r}")
         _choice("resampling", self.resampling, ("systematic", "stratified", "multinomial"))
         for name in ("num_particles", "num_smoothed", "em_iterations", "m_steps"):
             _positive_int(name, getattr(self, name))
@@ -250,12 +289,10 @@ def _dynamics_optimizer(config: EMConfig) -> optax.GradientTransformation:
     def labels(params: models.DynamicsParams) -> models.DynamicsParams:
         return models.DynamicsParams(jax.tree_util.tree_map(lambda _: "net", params.net), "noise")
 
+    # A known noise gets zero updates: its Cholesky factor stays what em_init set.
+    noise = optax.set_to_zero() if config.known_noise else optax.adam(config.noise_learning_rate)
     adam = optax.multi_transform(
-        {
-            "net": optax.adamw(config.learning_rate, weight_decay=config.weight_decay),
-            "noise": optax.adam(config.noise_learning_rate),
-        },
-        labels,
+        {"net": optax.adamw(config.learning_rate, weight_decay=config.weight_decay), "noise": noise}, labels
     )
     return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
 
@@ -270,18 +307,42 @@ def em_init(key: jax.Array, env, config: EMConfig, state_dim: int | None = None)
       state_dim: model state size; default ``env.state_dim`` (OR passes the
         observation size).
 
+    With ``config.known_noise`` the noise factor is the Cholesky factor of
+    the task's ``transition_cov`` (``(state_dim, state_dim)``).
+
     Returns:
       ``EMState``.
     """
     key_dyn, key_rew = jax.random.split(key)
     dim = env.state_dim if state_dim is None else state_dim
     dynamics = models.init_dynamics(key_dyn, dim, env.action_dim, config.hidden, config.init_noise)
+    if config.known_noise:
+        dynamics = dynamics._replace(chol_raw=_known_chol_raw(env, dim, dynamics.chol_raw.dtype))
     reward = models.init_reward(key_rew, dim, env.action_dim, config.hidden)
     opt = _dynamics_optimizer(config)
     rew_opt = optax.adam(config.reward_learning_rate)
     return EMState(
         dynamics, opt.init(dynamics), reward, rew_opt.init(reward), jnp.zeros((), jnp.int32), jnp.ones((), dynamics.chol_raw.dtype)
     )
+
+
+def _known_chol_raw(env, dim: int, dtype) -> jax.Array:
+    """``chol_raw`` (strict lower part of L, log of its diagonal) of the task's transition noise."""
+    cov = getattr(env, "transition_cov", None)
+    if cov is None and hasattr(env, "true_ssm"):
+        cov = env.true_ssm().transition_cov
+    if cov is None:
+        raise ValueError("EMConfig.known_noise needs a task with transition_cov (or true_ssm())")
+    cov = jnp.asarray(cov, dtype)
+    if cov.shape != (dim, dim):
+        raise ValueError(f"EMConfig.known_noise: the task's transition_cov must be ({dim}, {dim}), got {cov.shape}")
+    chol = linalg.cholesky(cov)
+    return jnp.tril(chol, -1) + jnp.diag(jnp.log(jnp.diagonal(chol)))
+
+
+def _project(params: models.DynamicsParams, config: EMConfig) -> models.DynamicsParams:
+    """The noise floor of a learned ``Q_phi`` (a known one is left as it is)."""
+    return params if config.known_noise else _floored(params, config.min_noise)
 
 
 def _floored(params: models.DynamicsParams, min_noise: float) -> models.DynamicsParams:
@@ -326,10 +387,25 @@ class EStepOut(NamedTuple):
     entropy: jax.Array  # () H(q) of the selected posterior
     used_smoothed: jax.Array  # () bool
     elbo: jax.Array  # () ELBO of the selected posterior under the learned model
+    elbo_filtered: jax.Array  # () ELBO of the filtered candidate
+    elbo_smoothed: jax.Array  # () ELBO of the smoothed candidate (the filtered one's without a smoother)
 
 
 def _select(use_smoothed, smoothed, filtered):
     return jax.tree_util.tree_map(lambda s, f: jnp.where(use_smoothed, s, f), smoothed, filtered)
+
+
+def _gated_choice(select, smoothed, h_s, elbo_s, filtered, h_f, elbo_f) -> EStepOut:
+    """The candidate with the higher ELBO (the smoothed one on ties, or outright when not ``select``)."""
+    use_s = jnp.logical_or(~select, elbo_s >= elbo_f)
+    return EStepOut(
+        posterior=_select(use_s, smoothed, filtered),
+        entropy=jnp.where(use_s, h_s, h_f),
+        used_smoothed=use_s,
+        elbo=jnp.where(use_s, elbo_s, elbo_f),
+        elbo_filtered=elbo_f,
+        elbo_smoothed=elbo_s,
+    )
 
 
 def e_step(
@@ -343,6 +419,12 @@ def e_step(
     observation_log_prob: Callable | None = None,
 ) -> EStepOut:
     """Posterior of one trajectory with evidence-gated smoothing (§V-C).
+
+    Each candidate's ELBO is ``Q + H`` under the learned model. With particles
+    both are estimated from M paths (the smoother's, or ancestor-traced ones
+    for the filter) with ``config.entropy_estimator``; with ``"marginal"`` the
+    filtered candidate's entropy is the paper's plug-in on the filter's
+    weighted particles.
 
     Args:
       key: PRNG key (particle estimator only).
@@ -364,8 +446,7 @@ def e_step(
         h_f, h_s = gaussian_entropy(filt), gaussian_entropy(smooth)
         elbo_f = gaussian_expected_log_joint(model_ssm, filt, observations, actions) + h_f
         elbo_s = gaussian_expected_log_joint(model_ssm, smooth, observations, actions) + h_s
-        use_s = jnp.logical_or(~select, elbo_s >= elbo_f)
-        return EStepOut(_select(use_s, smooth, filt), jnp.where(use_s, h_s, h_f), use_s, jnp.where(use_s, elbo_s, elbo_f))
+        return _gated_choice(select, smooth, h_s, elbo_s, filt, h_f, elbo_f)
 
     key_pf, key_trace, key_smooth = jax.random.split(key, 3)
     pf = bootstrap_particle_filter(
@@ -379,19 +460,151 @@ def e_step(
         observation_log_prob=observation_log_prob,
     )
     traced = ParticlePosterior(trace_ancestors(key_trace, pf, config.num_smoothed))
-    h_f = weighted_particle_entropy(pf.particles, pf.log_weights)
+    if config.entropy_estimator == "marginal":
+        h_f = weighted_particle_entropy(pf.particles, pf.log_weights)
+    else:
+        h_f = particle_entropy(traced.trajectories, config.entropy_estimator)
     elbo_f = expected_log_joint(model_ssm, traced, observations, actions, observation_log_prob) + h_f
     if config.particle_smoother == "ancestors":
-        return EStepOut(traced, h_f, jnp.asarray(False), elbo_f)
+        return EStepOut(traced, h_f, jnp.asarray(False), elbo_f, elbo_f, elbo_f)
     smooth = ParticlePosterior(backward_simulation_smoother(key_smooth, filter_ssm, pf, actions, config.num_smoothed))
-    h_s = particle_entropy(smooth.trajectories)
+    h_s = particle_entropy(smooth.trajectories, config.entropy_estimator)
     elbo_s = expected_log_joint(model_ssm, smooth, observations, actions, observation_log_prob) + h_s
-    use_s = jnp.logical_or(~select, elbo_s >= elbo_f)
-    return EStepOut(_select(use_s, smooth, traced), jnp.where(use_s, h_s, h_f), use_s, jnp.where(use_s, elbo_s, elbo_f))
+    return _gated_choice(select, smooth, h_s, elbo_s, traced, h_f, elbo_f)
 
 
 # ---------------------------------------------------------------------------
-# The model-learning step.
+# The gated M-step (§V-B): one update, and the loop of them on one posterior.
+
+
+class MStepState(NamedTuple):
+    """Carried state of the gated M-steps on one posterior."""
+
+    dynamics: models.DynamicsParams
+    opt_state: Any  # optax state of the dynamics optimizer
+    step_scale: jax.Array  # () multiplier of the update, halved on each rejection
+    running: jax.Array  # () bool, this EM iteration's M-steps continue
+    loss: jax.Array  # () -Q(q, phi) per trajectory per time step at the current phi
+
+
+class MStepInfo(NamedTuple):
+    """Diagnostics of one gated update (stacked to ``(m_steps,)`` by ``gated_m_steps``)."""
+
+    attempted: jax.Array  # () bool, the update was tried (its iteration had not stopped)
+    accepted: jax.Array  # () bool
+    improvement: jax.Array  # () the gated gain F or Q, nats per trajectory (0 when not attempted)
+
+
+def gated_update(
+    state: MStepState,
+    loss_fn: Callable,
+    optimizer: optax.GradientTransformation,
+    config: EMConfig,
+    gate_on: jax.Array,
+    horizon: int,
+    reference: jax.Array | None = None,
+    use_reference: jax.Array | bool = True,
+) -> tuple[MStepState, MStepInfo]:
+    """One optax step on ``loss_fn``, kept iff the evidence did not fall by more than eps.
+
+    With ``loss_fn(phi) = -Q(q, phi) / (T+1)`` the gain is ``Q(q, phi') - Q(q,
+    phi)`` (nats per trajectory); with ``reference = F(q_old, phi) - H(q)``
+    it is ``Q(q, phi') + H(q) - F(q_old, phi) = F(q, phi') - F(q_old, phi)``,
+    the gate of the first M-step after an E-step. Accepted iff ``gain >= -eps``
+    (or the gate is off).
+
+    Args:
+      state: ``MStepState``.
+      loss_fn: ``DynamicsParams -> ()``, ``-Q`` per trajectory per time step.
+      optimizer: the dynamics optimizer.
+      config: ``gate_tolerance``, ``min_noise``, ``known_noise``.
+      gate_on: ``()`` bool.
+      horizon: T (the loss is per time step: ``T+1`` of them).
+      reference: optional ``()``, see above (None: the Q gate).
+      use_reference: ``()`` bool, gate on ``reference`` (else on Q).
+
+    Returns:
+      ``(MStepState, MStepInfo)``; a rejected update leaves the parameters and
+      optimizer state as they were and stops the loop (``running`` False).
+    """
+    loss, grads = jax.value_and_grad(loss_fn)(state.dynamics)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.dynamics)
+    updates = jax.tree_util.tree_map(lambda u: state.step_scale * u, updates)
+    candidate = _project(optax.apply_updates(state.dynamics, updates), config)
+    new_loss = loss_fn(candidate)
+    improvement = (loss - new_loss) * (horizon + 1)  # Q(q, phi') - Q(q, phi)
+    if reference is not None:
+        improvement = jnp.where(use_reference, -new_loss * (horizon + 1) - reference, improvement)
+    accept = jnp.logical_or(~gate_on, improvement >= -config.gate_tolerance)
+    pick = lambda new, old: jax.tree_util.tree_map(lambda x, y: jnp.where(accept, x, y), new, old)
+    # Not in the paper: a rejected update halves the step for the next attempt
+    # (accepted ones grow it back), so a batch retried later does not repeat
+    # the rejected step forever.
+    scale = jnp.where(accept, jnp.minimum(1.0, 1.25 * state.step_scale), jnp.maximum(0.5 * state.step_scale, 1e-3))
+    new_state = MStepState(
+        dynamics=pick(candidate, state.dynamics),
+        opt_state=pick(opt_state, state.opt_state),
+        step_scale=scale,
+        running=accept,
+        loss=jnp.where(accept, new_loss, loss),
+    )
+    return new_state, MStepInfo(jnp.asarray(True), accept, improvement)
+
+
+def gated_m_steps(
+    state: MStepState,
+    loss_fn: Callable,
+    optimizer: optax.GradientTransformation,
+    config: EMConfig,
+    gate_on: jax.Array,
+    horizon: int,
+    reference: jax.Array,
+    use_reference: jax.Array,
+) -> tuple[MStepState, MStepInfo]:
+    """Up to ``config.m_steps`` gated updates on one posterior, stopping at the first rejection.
+
+    The first update is gated on ``F`` against ``reference`` where
+    ``use_reference`` (``gated_update``), on ``Q`` otherwise; the later ones
+    on ``Q``.
+
+    Args:
+      state: ``MStepState`` with ``running`` True.
+      loss_fn, optimizer, config, gate_on, horizon: as for ``gated_update``.
+      reference: ``()`` ``F(q_old, phi) - H(q)``.
+      use_reference: ``()`` bool.
+
+    Returns:
+      ``(MStepState, MStepInfo)`` with ``(m_steps,)`` info fields.
+    """
+    skipped = MStepInfo(jnp.asarray(False), jnp.asarray(False), jnp.zeros((), state.loss.dtype))
+    update = functools.partial(
+        gated_update, loss_fn=loss_fn, optimizer=optimizer, config=config, gate_on=gate_on, horizon=horizon
+    )
+
+    def _m_step(carry: MStepState, index):
+        """One gated update (skipped once the iteration has stopped)."""
+        first = jnp.logical_and(use_reference, index == 0)
+        run = functools.partial(update, reference=reference, use_reference=first)
+        return jax.lax.cond(carry.running, run, lambda c: (c, skipped), carry)
+
+    return jax.lax.scan(_m_step, state, jnp.arange(config.m_steps))
+
+
+# ---------------------------------------------------------------------------
+# The model-learning step: EM iterations on one batch.
+
+
+class _Context(NamedTuple):
+    """What the EM iterations of one model-learning step share (closed over, not carried)."""
+
+    batch: Batch
+    env: Any
+    config: EMConfig
+    prior_ssm: GaussianSSM | None
+    step: jax.Array  # () int32, model-learning steps taken before this one
+    gate_on: jax.Array  # () bool, evidence-gated optimization
+    select: jax.Array  # () bool, evidence-gated smoothing
+    optimizer: optax.GradientTransformation
 
 
 class _EMCarry(NamedTuple):
@@ -403,21 +616,10 @@ class _EMCarry(NamedTuple):
     attempted: jax.Array  # () int32 attempted M-steps
     iterations: jax.Array  # () int32 EM iterations run
     elbo_before: jax.Array  # ()
-    elbo_after: jax.Array  # ()
+    elbo_after: jax.Array  # () F(q, phi) of the last iteration run: its posterior, its final phi
     smoothed: jax.Array  # () sum over iterations of the smoothed fraction
     m_loss: jax.Array  # ()
     means: jax.Array  # (B, T+1, D) posterior means of the last E-step (for the reward model)
-
-
-class _MCarry(NamedTuple):
-    dynamics: models.DynamicsParams
-    opt_state: Any
-    step_scale: jax.Array  # ()
-    running: jax.Array  # () bool, this EM iteration's M-steps continue
-    ended_batch: jax.Array  # () bool, the first M-step was rejected
-    accepted: jax.Array  # () int32
-    attempted: jax.Array  # () int32
-    loss: jax.Array  # ()
 
 
 def _posterior_means(posterior) -> jax.Array:
@@ -428,6 +630,114 @@ def _posterior_means(posterior) -> jax.Array:
 
 def _active_until(limit: int | None, step: jax.Array) -> jax.Array:
     return jnp.asarray(True) if limit is None else step < limit
+
+
+def _batch_q(dynamics: models.DynamicsParams, posterior, ctx: _Context) -> jax.Array:
+    """Batch mean of ``Q(q, phi)`` (nats per trajectory) under the learned model."""
+    ssm = models.dynamics_ssm(dynamics, ctx.env)
+    obs_log_prob = getattr(ctx.env, "observation_log_prob", None)
+    one = functools.partial(expected_log_joint, ssm, observation_log_prob=obs_log_prob)
+    return jnp.mean(jax.vmap(one)(posterior, ctx.batch.observations, ctx.batch.actions))
+
+
+def _m_loss(dynamics: models.DynamicsParams, posterior, ctx: _Context) -> jax.Array:
+    """The M-step's loss: ``-Q`` per trajectory per time step at the projected parameters."""
+    return -_batch_q(_project(dynamics, ctx.config), posterior, ctx) / (ctx.batch.actions.shape[1] + 1)
+
+
+def _e_step_all(keys: jax.Array, filter_ssm: GaussianSSM, model_ssm: GaussianSSM, ctx: _Context) -> EStepOut:
+    """``e_step`` on every trajectory of the batch (keys ``(B,)``)."""
+    obs_log_prob = getattr(ctx.env, "observation_log_prob", None)
+    one = lambda k, o, a: e_step(k, filter_ssm, model_ssm, o, a, ctx.config, ctx.select, obs_log_prob)
+    return jax.vmap(one)(keys, ctx.batch.observations, ctx.batch.actions)
+
+
+def _batch_e_step(key: jax.Array, dynamics: models.DynamicsParams, use_prior: jax.Array, ctx: _Context) -> EStepOut:
+    """The batch's E-step: with the learned model and ``Q_hat``, or (``use_prior``) the prior model (§V-F)."""
+    config = ctx.config
+    keys = jax.random.split(key, ctx.batch.actions.shape[0])
+    model_ssm = models.dynamics_ssm(dynamics, ctx.env)
+    learned = models.dynamics_ssm(dynamics, ctx.env, noise=filter_noise(dynamics, config, ctx.step))
+    if ctx.prior_ssm is None or config.prior_steps == 0:
+        return _e_step_all(keys, learned, model_ssm, ctx)
+    prior_cov = ctx.prior_ssm.transition_cov
+    noise = prior_cov + config.noise_offset * jnp.eye(prior_cov.shape[-1], dtype=prior_cov.dtype)
+    prior = model_ssm._replace(transition_fn=ctx.prior_ssm.transition_fn, transition_cov=noise)
+    return jax.lax.cond(
+        use_prior,
+        lambda _: _e_step_all(keys, prior, model_ssm, ctx),
+        lambda _: _e_step_all(keys, learned, model_ssm, ctx),
+        None,
+    )
+
+
+def _run_em_iteration(ctx: _Context, carry: _EMCarry, index: jax.Array, key: jax.Array) -> _EMCarry:
+    """E-step with gated smoothing, then gated M-steps; a rejected first M-step ends the batch."""
+    use_prior = jnp.logical_and(index == 0, ctx.step < ctx.config.prior_steps)
+    out = _batch_e_step(key, carry.dynamics, use_prior, ctx)
+    entropy = jnp.mean(out.entropy)
+    m0 = MStepState(carry.dynamics, carry.opt_state, carry.step_scale, jnp.asarray(True), carry.m_loss)
+    loss_fn = functools.partial(_m_loss, posterior=out.posterior, ctx=ctx)
+    # The first M-step is gated on F against the previous iteration's F(q, phi)
+    # (elbo_after); iteration 0 has none on this batch and is gated on Q.
+    horizon = ctx.batch.actions.shape[1]
+    m, info = gated_m_steps(
+        m0, loss_fn, ctx.optimizer, ctx.config, ctx.gate_on, horizon, carry.elbo_after - entropy, index > 0
+    )
+    return _EMCarry(
+        dynamics=m.dynamics,
+        opt_state=m.opt_state,
+        step_scale=m.step_scale,
+        active=info.accepted[0],
+        accepted=carry.accepted + jnp.sum(info.accepted.astype(jnp.int32)),
+        attempted=carry.attempted + jnp.sum(info.attempted.astype(jnp.int32)),
+        iterations=carry.iterations + 1,
+        elbo_before=jnp.where(index == 0, jnp.mean(out.elbo), carry.elbo_before),
+        elbo_after=_batch_q(m.dynamics, out.posterior, ctx) + entropy,
+        smoothed=carry.smoothed + jnp.mean(out.used_smoothed.astype(carry.smoothed.dtype)),
+        m_loss=m.loss,
+        means=_posterior_means(out.posterior),
+    )
+
+
+def _em_iteration(ctx: _Context, carry: _EMCarry, inputs) -> tuple[_EMCarry, None]:
+    """One EM iteration (skipped once the batch has ended)."""
+    index, key = inputs
+    run = functools.partial(_run_em_iteration, ctx, index=index, key=key)
+    return jax.lax.cond(carry.active, run, lambda c: c, carry), None
+
+
+def _check_batch(batch: Batch, config: EMConfig, prior_ssm: GaussianSSM | None) -> None:
+    observations, actions = batch.observations, batch.actions
+    if actions.ndim != 3:
+        raise ValueError(f"batch.actions must have shape (B, T, A), got {actions.shape}")
+    if observations.shape[:2] != (actions.shape[0], actions.shape[1] + 1):
+        raise ValueError(
+            f"batch.observations must have shape (B, T+1, ...) = ({actions.shape[0]}, {actions.shape[1] + 1}, ...),"
+            f" got {observations.shape}"
+        )
+    if config.prior_steps > 0 and prior_ssm is None:
+        raise ValueError("EMConfig.prior_steps > 0 needs a prior_ssm")
+
+
+def _initial_carry(state: EMState, batch: Batch) -> _EMCarry:
+    dtype = jnp.result_type(state.dynamics.chol_raw)
+    zero = jnp.zeros((), dtype)
+    num_traj, horizon = batch.actions.shape[:2]
+    return _EMCarry(
+        dynamics=state.dynamics,
+        opt_state=state.opt_state,
+        step_scale=state.step_scale,
+        active=jnp.asarray(True),
+        accepted=jnp.zeros((), jnp.int32),
+        attempted=jnp.zeros((), jnp.int32),
+        iterations=jnp.zeros((), jnp.int32),
+        elbo_before=zero,
+        elbo_after=zero,
+        smoothed=zero,
+        m_loss=zero,
+        means=jnp.zeros((num_traj, horizon + 1, state.dynamics.chol_raw.shape[-1]), dtype),
+    )
 
 
 def model_learning_step(
@@ -456,142 +766,27 @@ def model_learning_step(
     Returns:
       ``(EMState, EMInfo)``.
     """
-    observations, actions = batch.observations, batch.actions
-    if actions.ndim != 3:
-        raise ValueError(f"batch.actions must have shape (B, T, A), got {actions.shape}")
-    if observations.shape[:2] != (actions.shape[0], actions.shape[1] + 1):
-        raise ValueError(
-            f"batch.observations must have shape (B, T+1, ...) = ({actions.shape[0]}, {actions.shape[1] + 1}, ...),"
-            f" got {observations.shape}"
-        )
-    if config.prior_steps > 0 and prior_ssm is None:
-        raise ValueError("EMConfig.prior_steps > 0 needs a prior_ssm")
-    obs_log_prob = getattr(env, "observation_log_prob", None)
-    num_traj, horizon = actions.shape[0], actions.shape[1]
-    optimizer = _dynamics_optimizer(config)
-    gate_on = jnp.logical_and(config.gate_updates, _active_until(config.gate_steps, state.step))
-    select = jnp.logical_and(config.gate_smoothing, _active_until(config.gate_smoothing_steps, state.step))
-    key_em, key_reward = jax.random.split(key)
-
-    def batch_q(dynamics, posterior):
-        ssm = models.dynamics_ssm(dynamics, env)
-        values = jax.vmap(lambda q, o, a: expected_log_joint(ssm, q, o, a, obs_log_prob))(
-            posterior, observations, actions
-        )
-        return jnp.mean(values)
-
-    def run_e_step(key, dynamics, use_prior):
-        keys = jax.random.split(key, num_traj)
-        model_ssm = models.dynamics_ssm(dynamics, env)
-
-        def learned(_):
-            noise = filter_noise(dynamics, config, state.step)
-            ssm = models.dynamics_ssm(dynamics, env, noise=noise)
-            return jax.vmap(lambda k, o, a: e_step(k, ssm, model_ssm, o, a, config, select, obs_log_prob))(
-                keys, observations, actions
-            )
-
-        if prior_ssm is None or config.prior_steps == 0:
-            return learned(None)
-
-        def prior(_):
-            dim = prior_ssm.transition_cov.shape[-1]
-            noise = prior_ssm.transition_cov + config.noise_offset * jnp.eye(dim, dtype=prior_ssm.transition_cov.dtype)
-            ssm = model_ssm._replace(transition_fn=prior_ssm.transition_fn, transition_cov=noise)
-            return jax.vmap(lambda k, o, a: e_step(k, ssm, model_ssm, o, a, config, select, obs_log_prob))(
-                keys, observations, actions
-            )
-
-        return jax.lax.cond(use_prior, prior, learned, None)
-
-    def run_m_steps(m0: _MCarry, posterior) -> _MCarry:
-        loss_fn = lambda d: -batch_q(_floored(d, config.min_noise), posterior) / (horizon + 1)
-
-        def _m_step(carry: _MCarry, index):
-            """One gated gradient step on -Q (skipped once the iteration has stopped)."""
-
-            def run(c: _MCarry) -> _MCarry:
-                loss, grads = jax.value_and_grad(loss_fn)(c.dynamics)
-                updates, opt_state = optimizer.update(grads, c.opt_state, c.dynamics)
-                updates = jax.tree_util.tree_map(lambda u: c.step_scale * u, updates)
-                candidate = _floored(optax.apply_updates(c.dynamics, updates), config.min_noise)
-                new_loss = loss_fn(candidate)
-                improvement = (loss - new_loss) * (horizon + 1)  # Q(q, phi') - Q(q, phi), nats per trajectory
-                accept = jnp.logical_or(~gate_on, improvement >= -config.gate_tolerance)
-                pick = lambda new, old: jax.tree_util.tree_map(lambda x, y: jnp.where(accept, x, y), new, old)
-                # Not in the paper: a rejected update halves the step for the next
-                # attempt (accepted ones grow it back), so a batch retried later does
-                # not repeat the rejected step forever.
-                scale = jnp.where(accept, jnp.minimum(1.0, 1.25 * c.step_scale), jnp.maximum(0.5 * c.step_scale, 1e-3))
-                return _MCarry(
-                    dynamics=pick(candidate, c.dynamics),
-                    opt_state=pick(opt_state, c.opt_state),
-                    step_scale=scale,
-                    running=accept,
-                    ended_batch=jnp.logical_and(~accept, index == 0),
-                    accepted=c.accepted + accept.astype(jnp.int32),
-                    attempted=c.attempted + 1,
-                    loss=jnp.where(accept, new_loss, loss),
-                )
-
-            return jax.lax.cond(carry.running, run, lambda c: c, carry), None
-
-        m, _ = jax.lax.scan(_m_step, m0, jnp.arange(config.m_steps))
-        return m
-
-    def _em_iteration(carry: _EMCarry, inputs):
-        """E-step, then gated M-steps (skipped once the batch has ended)."""
-        index, key_iter = inputs
-
-        def run(c: _EMCarry) -> _EMCarry:
-            use_prior = jnp.logical_and(index == 0, state.step < config.prior_steps)
-            out = run_e_step(key_iter, c.dynamics, use_prior)
-            m0 = _MCarry(
-                c.dynamics, c.opt_state, c.step_scale, jnp.asarray(True), jnp.asarray(False), c.accepted, c.attempted, c.m_loss
-            )
-            m = run_m_steps(m0, out.posterior)
-            elbo_after = batch_q(m.dynamics, out.posterior) + jnp.mean(out.entropy)
-            return _EMCarry(
-                dynamics=m.dynamics,
-                opt_state=m.opt_state,
-                step_scale=m.step_scale,
-                active=~m.ended_batch,
-                accepted=m.accepted,
-                attempted=m.attempted,
-                iterations=c.iterations + 1,
-                elbo_before=jnp.where(index == 0, jnp.mean(out.elbo), c.elbo_before),
-                elbo_after=elbo_after,
-                smoothed=c.smoothed + jnp.mean(out.used_smoothed.astype(c.smoothed.dtype)),
-                m_loss=m.loss,
-                means=_posterior_means(out.posterior),
-            )
-
-        return jax.lax.cond(carry.active, run, lambda c: c, carry), None
-
-    dtype = jnp.result_type(state.dynamics.chol_raw)
-    dim = state.dynamics.chol_raw.shape[-1]
-    zero = jnp.zeros((), dtype)
-    c0 = _EMCarry(
-        dynamics=state.dynamics,
-        opt_state=state.opt_state,
-        step_scale=state.step_scale,
-        active=jnp.asarray(True),
-        accepted=jnp.zeros((), jnp.int32),
-        attempted=jnp.zeros((), jnp.int32),
-        iterations=jnp.zeros((), jnp.int32),
-        elbo_before=zero,
-        elbo_after=zero,
-        smoothed=zero,
-        m_loss=zero,
-        means=jnp.zeros((num_traj, horizon + 1, dim), dtype),
+    _check_batch(batch, config, prior_ssm)
+    ctx = _Context(
+        batch=batch,
+        env=env,
+        config=config,
+        prior_ssm=prior_ssm,
+        step=state.step,
+        gate_on=jnp.logical_and(config.gate_updates, _active_until(config.gate_steps, state.step)),
+        select=jnp.logical_and(config.gate_smoothing, _active_until(config.gate_smoothing_steps, state.step)),
+        optimizer=_dynamics_optimizer(config),
     )
+    key_em, key_reward = jax.random.split(key)
     keys = jax.random.split(key_em, config.em_iterations)
-    c, _ = jax.lax.scan(_em_iteration, c0, (jnp.arange(config.em_iterations), keys))
-
-    reward, reward_opt_state, reward_loss = state.reward, state.reward_opt_state, zero
+    c, _ = jax.lax.scan(
+        functools.partial(_em_iteration, ctx), _initial_carry(state, batch), (jnp.arange(config.em_iterations), keys)
+    )
+    dtype = jnp.result_type(state.dynamics.chol_raw)
+    reward, reward_opt_state, reward_loss = state.reward, state.reward_opt_state, jnp.zeros((), dtype)
     if not env.reward_known:
         reward, reward_opt_state, reward_loss = fit_reward(
-            key_reward, state.reward, state.reward_opt_state, c.means, actions, batch.rewards, config
+            key_reward, state.reward, state.reward_opt_state, c.means, batch.actions, batch.rewards, config
         )
     new_state = EMState(c.dynamics, c.opt_state, reward, reward_opt_state, state.step + 1, c.step_scale)
     info = EMInfo(
@@ -701,14 +896,14 @@ def regression_step(
       ``(EMState, EMInfo)`` (ELBO fields are 0).
     """
     optimizer = _dynamics_optimizer(config)
-    loss_fn = lambda d: regression_loss(_floored(d, config.min_noise), inputs, actions)
+    loss_fn = lambda d: regression_loss(_project(d, config), inputs, actions)
 
     def _step(carry, _):
         """One regression Adam step."""
         d, o = carry
         loss, grads = jax.value_and_grad(loss_fn)(d)
         updates, o = optimizer.update(grads, o, d)
-        return (_floored(optax.apply_updates(d, updates), config.min_noise), o), loss
+        return (_project(optax.apply_updates(d, updates), config), o), loss
 
     (dynamics, opt_state), _ = jax.lax.scan(
         _step, (state.dynamics, state.opt_state), None, length=config.em_iterations * config.m_steps

@@ -62,6 +62,8 @@ def test_config_validation_names_the_field():
         em.EMConfig(gate_steps=-2)
     with pytest.raises(ValueError, match="EMConfig.hidden"):
         em.EMConfig(hidden=())
+    with pytest.raises(ValueError, match="EMConfig.entropy_estimator must be one of"):
+        em.EMConfig(entropy_estimator="plug-in")
 
 
 def test_ek_embrl_identifies_a_linear_gaussian_system():
@@ -137,24 +139,40 @@ def test_accepted_updates_never_lower_q():
     assert np.any(np.asarray(gated.accept_rate) < 1.0)
 
 
-def test_gating_off_is_plain_em():
+_PLAIN = dict(
+    estimator="ekf", em_iterations=2, m_steps=3, gate_updates=False, gate_smoothing=False, hidden=(8, 8),
+    noise_offset=0.05, noise_offset_decay=0.5, noise_scale=4.0, noise_scale_decay=0.5,
+)  # fmt: skip
+
+
+@pytest.mark.parametrize("inflation, step", [("offset", 0), ("offset", 3), ("scale", 3)])
+def test_gating_off_is_plain_em(inflation, step):
     env = _env(LINEAR)
     _, batch = _data(3, 4, 15)
-    config = em.EMConfig(
-        estimator="ekf", em_iterations=2, m_steps=3, gate_updates=False, gate_smoothing=False, hidden=(8, 8)
-    )
-    state = em.em_init(jax.random.key(0), env, config)
+    config = em.EMConfig(inflation=inflation, **_PLAIN)
+    state = em.em_init(jax.random.key(0), env, config)._replace(step=jnp.asarray(step, jnp.int32))
     new_state, info = jax.jit(lambda s: em.model_learning_step(jax.random.key(1), s, batch, env, config))(state)
     # Plain EM written out: EKS with Q_hat, then Adam steps on -Q per time step
     # (one Adam for all parameters: with equal step sizes and no weight decay the
-    # library's per-group Adam is the same elementwise update).
+    # library's per-group Adam is the same elementwise update). Q_hat after k
+    # model-learning steps: Q_phi + offset decay^k I, or (1 + (scale - 1) decay^k) Q_phi.
     optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate))
     horizon = batch.actions.shape[1]
+    if inflation == "offset":
+        inflate = lambda q: q + 0.05 * 0.5**step * jnp.eye(2)
+    else:
+        inflate = lambda q: (1.0 + 3.0 * 0.5**step) * q
 
     @jax.jit
     def posterior(p):
-        ssm_hat = models.dynamics_ssm(p, env, noise=models.noise_cov(p) + config.noise_offset * jnp.eye(2))
+        ssm_hat = models.dynamics_ssm(p, env, noise=inflate(models.noise_cov(p)))
         return jax.vmap(lambda o, a: extended_kalman_smoother(ssm_hat, o, a))(batch.observations, batch.actions)
+
+    @jax.jit
+    def elbo(p, post):
+        ssm = models.dynamics_ssm(p, env)
+        q = jax.vmap(lambda m, o, a: em.expected_log_joint(ssm, m, o, a))(post, batch.observations, batch.actions)
+        return jnp.mean(q + jax.vmap(em.gaussian_entropy)(post))
 
     @jax.jit
     def adam_step(p, opt_state, post):
@@ -168,12 +186,17 @@ def test_gating_off_is_plain_em():
 
     params = state.dynamics
     opt_state = optimizer.init(params)
-    for _ in range(config.em_iterations):
+    for i in range(config.em_iterations):
         post = posterior(params)
+        if i == 0:
+            elbo_before = elbo(params, post)
         for _ in range(config.m_steps):
             params, opt_state = adam_step(params, opt_state, post)
     for got, want in zip(jax.tree_util.tree_leaves(new_state.dynamics), jax.tree_util.tree_leaves(params)):
         np.testing.assert_allclose(got, want, rtol=2e-4, atol=1e-6)
+    # The ELBO of the first posterior depends strongly on Q_hat (the parameters less so).
+    np.testing.assert_allclose(float(info.elbo_before), float(elbo_before), rtol=1e-5)
+    np.testing.assert_allclose(float(info.elbo_after), float(elbo(params, post)), rtol=1e-5)
     assert float(info.accept_rate) == 1.0 and int(info.em_iterations_run) == 2
 
 

@@ -1,0 +1,162 @@
+"""Evidence-gated optimization (§V-B): the F gate after an E-step, the Q gate after it, step sizes, gate_steps."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from embrl_jax import em, models
+from embrl_jax.filters.kalman import extended_kalman_smoother
+from tests import reference
+from tests.test_em import LINEAR, _data, _env
+
+ENV = _env(LINEAR)
+_, BATCH = _data(11, 8, 20)
+HORIZON = BATCH.actions.shape[1]
+
+
+def _loss_fn(posterior):
+    """``-Q(q, phi)`` per trajectory per time step on ``BATCH``, written with the public ``expected_log_joint``."""
+
+    def loss(dynamics):
+        ssm = models.dynamics_ssm(dynamics, ENV)
+        q = jax.vmap(lambda p, o, a: em.expected_log_joint(ssm, p, o, a))(posterior, BATCH.observations, BATCH.actions)
+        return -jnp.mean(q) / (HORIZON + 1)
+
+    return loss
+
+
+def _posterior(dynamics, config, step=0):
+    """The E-step without gated smoothing: EKS of every trajectory under ``Q_hat``."""
+    noise = em.filter_noise(dynamics, config, jnp.asarray(step))
+    ssm = models.dynamics_ssm(dynamics, ENV, noise=noise)
+    return jax.vmap(lambda o, a: extended_kalman_smoother(ssm, o, a))(BATCH.observations, BATCH.actions)
+
+
+# The E-step of iteration 0 uses the true model (prior-assisted) with its true noise:
+# its posterior is exact, and F(q0, phi) is high for any phi that fits it. Iteration
+# 1 filters with the learned model and Q_hat = 100 Q_phi: a posterior that follows the
+# noisy observations, which lowers F. The Q gate compares phi' with phi on that
+# posterior only and accepts the first M-step; the F gate compares with F(q0, phi).
+_F_CONFIG = em.EMConfig(
+    estimator="ekf", em_iterations=2, m_steps=5, learning_rate=3e-3, gate_smoothing=False, prior_steps=1,
+    inflation="scale", noise_scale=100.0, noise_scale_decay=1.0, noise_offset=0.0, hidden=(8, 8),
+)  # fmt: skip
+
+
+def test_first_m_step_after_an_e_step_is_gated_on_f():
+    prior = reference.to_ssm(LINEAR, jnp.float32)
+    one_iteration = dataclasses.replace(_F_CONFIG, em_iterations=1)
+    state = em.em_init(jax.random.key(0), ENV, _F_CONFIG)
+    step = lambda c: jax.jit(lambda s: em.model_learning_step(jax.random.key(1), s, BATCH, ENV, c, prior_ssm=prior))
+    state_1, info_1 = step(one_iteration)(state)
+    state_2, info_2 = step(_F_CONFIG)(state)
+    assert int(info_1.em_iterations_run) == 1 and float(info_1.accept_rate) == 1.0, "iteration 0 must update"
+
+    @jax.jit
+    def gates(state_1, f_previous):
+        """Iteration 1 by hand: its E-step, F before and after it, and both gates on its first M-step."""
+        posterior = _posterior(state_1.dynamics, _F_CONFIG)
+        entropy = jnp.mean(jax.vmap(em.gaussian_entropy)(posterior))
+        loss_fn = _loss_fn(posterior)
+        f_new = -loss_fn(state_1.dynamics) * (HORIZON + 1) + entropy  # F(q1, phi1)
+        m0 = em.MStepState(state_1.dynamics, state_1.opt_state, state_1.step_scale, jnp.asarray(True), jnp.zeros(()))
+        update = lambda **kw: em.gated_update(
+            m0, loss_fn, em._dynamics_optimizer(_F_CONFIG), _F_CONFIG, jnp.asarray(True), HORIZON, **kw
+        )[1]
+        return f_new, update(), update(reference=f_previous - entropy)
+
+    f_new, q_gate, f_gate = gates(state_1, info_1.elbo_after)
+    # The E-step lowered F; the M-step raises Q on the new posterior but not F back
+    # above F(q0, phi1).
+    assert float(f_new) < float(info_1.elbo_after) - 10.0, (f_new, info_1.elbo_after)
+    assert bool(q_gate.accepted) and float(q_gate.improvement) > 0.0
+    assert not bool(f_gate.accepted) and float(f_gate.improvement) < -10.0
+    # In the model-learning step iteration 1 ran, its first M-step was rejected, and
+    # the batch ended with the model of iteration 0.
+    assert int(info_2.em_iterations_run) == 2
+    np.testing.assert_allclose(float(info_2.accept_rate), 5 / 6)
+    for got, want in zip(jax.tree_util.tree_leaves(state_2.dynamics), jax.tree_util.tree_leaves(state_1.dynamics)):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_allclose(float(info_2.elbo_after), float(f_new), rtol=1e-5)
+    assert float(state_2.step_scale) == 0.5
+
+
+_BIG_STEP = em.EMConfig(estimator="ekf", m_steps=10, learning_rate=0.3, gate_tolerance=0.5, hidden=(16, 16))
+
+
+@jax.jit
+def _m_loop(key):
+    """Gated M-steps with a step size far too large, on a fixed posterior."""
+    dynamics = em.em_init(key, ENV, _BIG_STEP).dynamics
+    optimizer = em._dynamics_optimizer(_BIG_STEP)
+    posterior = _posterior(dynamics, _BIG_STEP)
+    loss_fn = _loss_fn(posterior)
+    m0 = em.MStepState(dynamics, optimizer.init(dynamics), jnp.ones(()), jnp.asarray(True), jnp.zeros(()))
+    m, info = em.gated_m_steps(m0, loss_fn, optimizer, _BIG_STEP, jnp.asarray(True), HORIZON, jnp.zeros(()), False)
+    q = lambda d: -loss_fn(d) * (HORIZON + 1)
+    return info, m.step_scale, q(m.dynamics) - q(dynamics)
+
+
+def test_accepted_m_steps_never_lower_q_and_a_rejection_stops_and_halves():
+    infos, scales, gains = jax.tree.map(np.asarray, jax.vmap(_m_loop)(jax.random.split(jax.random.key(3), 6)))
+    eps = _BIG_STEP.gate_tolerance
+    rejected_any = False
+    for info, scale, gain in zip(zip(*infos), scales, gains):
+        attempted, accepted, improvement = (np.asarray(x) for x in info)
+        assert np.all(improvement[accepted] >= -eps)
+        assert np.all(improvement[attempted & ~accepted] < -eps)
+        # The loop stops at the first rejection: attempts are a prefix, all accepted but the last.
+        n = int(attempted.sum())
+        assert np.all(attempted[:n]) and not np.any(attempted[n:]) and np.all(accepted[: n - 1])
+        # The reported gains are the true ones: they add up to the change of Q.
+        np.testing.assert_allclose(improvement[accepted].sum(), gain, rtol=1e-3, atol=1e-2)
+        rejected_any |= not accepted[n - 1]
+        # From scale 1: accepted updates keep it at 1, a rejection halves it.
+        assert scale == (1.0 if accepted[n - 1] else 0.5)
+    assert rejected_any, "the step size must be large enough for the gate to reject"
+
+
+def test_update_is_scaled_by_step_scale_which_grows_back():
+    dynamics = em.em_init(jax.random.key(4), ENV, _BIG_STEP).dynamics
+    optimizer = em._dynamics_optimizer(_BIG_STEP)
+    loss_fn = _loss_fn(_posterior(dynamics, _BIG_STEP))
+
+    @jax.jit
+    def halved():
+        m0 = em.MStepState(dynamics, optimizer.init(dynamics), jnp.asarray(0.5), jnp.asarray(True), jnp.zeros(()))
+        new, info = em.gated_update(m0, loss_fn, optimizer, _BIG_STEP, jnp.asarray(False), HORIZON)
+        full, _ = optimizer.update(jax.grad(loss_fn)(dynamics), optimizer.init(dynamics), dynamics)
+        return new, info, full
+
+    new, info, full = halved()
+    assert bool(info.accepted)
+    moved = jax.tree.map(lambda a, b: a - b, new.dynamics, dynamics)
+    for got, want in zip(jax.tree_util.tree_leaves(moved), jax.tree_util.tree_leaves(full)):
+        np.testing.assert_allclose(got, 0.5 * np.asarray(want), rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(float(new.step_scale), 0.625)
+
+
+_GATE_K = em.EMConfig(estimator="ekf", em_iterations=1, m_steps=10, learning_rate=0.3, gate_steps=1, hidden=(16, 16))
+
+
+@jax.jit
+def _runs_at_step(step, keys, batches):
+    def run(key, batch):
+        state = em.em_init(key, ENV, _GATE_K)._replace(step=step)
+        return em.model_learning_step(jax.random.fold_in(key, 1), state, batch, ENV, _GATE_K)[1]
+
+    return jax.vmap(run)(keys, batches)
+
+
+def test_gate_steps_turns_gating_off_after_k_steps():
+    keys = jax.random.split(jax.random.key(5), 6)
+    batches = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[_data(int(i), 8, 20)[1] for i in range(6)])
+    early = _runs_at_step(jnp.int32(0), keys, batches)
+    late = _runs_at_step(jnp.int32(1), keys, batches)
+    assert np.any(np.asarray(early.accept_rate) < 1.0)
+    assert np.all(np.asarray(late.accept_rate) == 1.0)
+    # Ungated, the same too-large steps lower Q.
+    assert np.any(np.asarray(late.elbo_after - late.elbo_before) < -1.0)

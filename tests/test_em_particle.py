@@ -1,0 +1,91 @@
+"""The particle E-step: evidence-gated smoothing with the true model, and ancestor tracing only.
+
+The ELBO bound: for any posterior q, F(q) = log p(o) - KL(q || p(s | o)) <= log p(o).
+A particle estimate of F has Monte Carlo error. For M draws from the exact posterior
+of a linear-Gaussian model, log p(s, o) = log p(o) + log p(s | o) and -2 log p(s | o)
+is chi-square with n = D (T+1) degrees of freedom up to a constant, so the Monte Carlo
+Q has standard deviation sqrt(n / 2 / M). The Markov-chain entropy's log-determinants
+are those of Wishart matrices with M-1-D degrees of freedom (tests/test_elbo_particle),
+standard deviation 1/2 sqrt((T+1) sum_i trigamma((M-1-D-i)/2)) if the steps were
+independent. The margin is Z = 4.5 times the root sum of squares of the two; the
+entropy's finite-M bias is negative, so it only helps the bound.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import special
+
+from embrl_jax import em
+from embrl_jax.elbo import particle_entropy
+from embrl_jax.filters.particle import bootstrap_particle_filter, trace_ancestors
+from tests import reference
+from tests.test_em import LINEAR, _data
+
+Z = 4.5
+NUM, HORIZON = 16, 20
+_, BATCH = _data(21, NUM, HORIZON)
+TRUE = reference.to_ssm(LINEAR, jnp.float32)
+MARKOV = em.EMConfig(num_particles=256, num_smoothed=32)
+MARGINAL = dataclasses.replace(MARKOV, entropy_estimator="marginal")
+
+
+def _e_steps(config):
+    keys = jax.random.split(jax.random.key(0), NUM)
+    run = lambda k, o, a: em.e_step(k, TRUE, TRUE, o, a, config, jnp.asarray(True))
+    return jax.jit(jax.vmap(run))(keys, BATCH.observations, BATCH.actions)
+
+
+def test_particle_elbos_bound_the_likelihood_and_the_smoother_wins_with_the_true_model():
+    out = jax.tree.map(np.asarray, _e_steps(MARKOV))
+    obs, act = np.asarray(BATCH.observations, np.float64), np.asarray(BATCH.actions, np.float64)
+    log_lik = np.array([reference.exact_log_likelihood(LINEAR, obs[i], act[i]) for i in range(NUM)])
+    m, dim = MARKOV.num_smoothed, 2
+    sd_q = np.sqrt(dim * (HORIZON + 1) / 2 / m)
+    sd_h = 0.5 * np.sqrt((HORIZON + 1) * np.sum(special.polygamma(1, (m - 1 - dim - np.arange(dim)) / 2)))
+    margin = Z * np.hypot(sd_q, sd_h)
+    assert margin < 10.0, "the margin stays small next to the ELBOs' gap (below)"
+    assert np.all(out.elbo_smoothed <= log_lik + margin), (out.elbo_smoothed - log_lik, margin)
+    assert np.all(out.elbo_filtered <= log_lik + margin), (out.elbo_filtered - log_lik, margin)
+    assert np.sum(out.used_smoothed) >= 0.75 * NUM, out.used_smoothed
+    # The smoothed estimate is close to the likelihood: the smoother's paths are
+    # near-exact posterior samples (a negative finite-M entropy bias aside).
+    assert np.all(np.abs(out.elbo_smoothed - log_lik) < 3 * margin), out.elbo_smoothed - log_lik
+
+
+def test_paper_plug_in_entropy_favours_the_filter():
+    # The same E-step with the sum of marginal entropies (and the filter's weighted
+    # marginals): it exceeds the joint entropy, the filter's the more, and the
+    # smoothed candidate is rarely picked even with the true model.
+    out = jax.tree.map(np.asarray, _e_steps(MARGINAL))
+    assert np.sum(out.used_smoothed) <= 0.25 * NUM, out.used_smoothed
+    # Both of its estimates exceed the likelihood, beyond the Monte Carlo margin (it is
+    # not a lower bound): measured 11-16 nats (smoothed) and 20-27 (filtered) above.
+    obs, act = np.asarray(BATCH.observations, np.float64), np.asarray(BATCH.actions, np.float64)
+    log_lik = np.array([reference.exact_log_likelihood(LINEAR, obs[i], act[i]) for i in range(NUM)])
+    assert np.mean(out.elbo_smoothed - log_lik) > 10.0 and np.mean(out.elbo_filtered - log_lik) > 10.0
+
+
+_ANCESTORS = em.EMConfig(num_particles=64, num_smoothed=8, particle_smoother="ancestors")
+
+
+@jax.jit
+def _ancestors_only(key, observations, actions):
+    out = em.e_step(key, TRUE, TRUE, observations, actions, _ANCESTORS, jnp.asarray(True))
+    key_pf, key_trace, _ = jax.random.split(key, 3)
+    pf = bootstrap_particle_filter(key_pf, TRUE, observations, actions, _ANCESTORS.num_particles)
+    paths = trace_ancestors(key_trace, pf, _ANCESTORS.num_smoothed)
+    backward = em.e_step(key, TRUE, TRUE, observations, actions, dataclasses.replace(_ANCESTORS, particle_smoother="backward"),
+                         jnp.asarray(False))  # fmt: skip
+    return out, paths, particle_entropy(paths), backward.posterior.trajectories
+
+
+def test_particle_smoother_ancestors_uses_the_traced_paths():
+    out, paths, entropy, backward = _ancestors_only(jax.random.key(1), BATCH.observations[0], BATCH.actions[0])
+    np.testing.assert_array_equal(out.posterior.trajectories, paths)
+    np.testing.assert_allclose(float(out.entropy), float(entropy), rtol=1e-6)
+    assert not bool(out.used_smoothed)
+    np.testing.assert_allclose(float(out.elbo), float(out.elbo_filtered))
+    assert not np.allclose(backward, paths), "the backward smoother's paths differ"
