@@ -17,9 +17,9 @@ import argparse
 import jax
 
 import envs
-from benchmarks._util import compile_seconds, interleaved_medians, machine
+from benchmarks.timing import compile_seconds, interleaved_medians, machine
 from embrl_jax import em
-from embrl_jax.task import rollout
+from embrl_jax.rollout import rollout
 
 
 def _data(env, num, horizon):

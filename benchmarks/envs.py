@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from benchmarks._util import compile_seconds, interleaved_medians, machine
+from benchmarks.timing import compile_seconds, interleaved_medians, machine
 
 
 def _task_step_fn(env, num_envs: int, num_steps: int):
@@ -75,9 +75,9 @@ def _brax_native_step_fn(name: str, num_envs: int, num_steps: int):
     """``key -> final states``: brax's own vmapped ``env.step`` with random actions."""
     from brax.envs.wrappers.training import VmapWrapper
 
-    from envs.brax_interop import _load
+    from envs.brax_interop import load_brax_env
 
-    env = VmapWrapper(_load(name, "generalized"))
+    env = VmapWrapper(load_brax_env(name, "generalized"))
 
     def _step(state, key):
         """One step of every copy."""

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks._util import block, compile_seconds, interleaved_medians, machine
+from benchmarks.timing import block, compile_seconds, interleaved_medians, machine
 from embrl_jax import GaussianSSM, extended_kalman_smoother, sample_trajectory
 
 B, T, D, O, A, H = 64, 200, 4, 2, 1, 64

@@ -53,7 +53,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks._util import block, compile_seconds, interleaved_medians, machine  # noqa: E402
+from benchmarks.timing import block, compile_seconds, interleaved_medians, machine  # noqa: E402
 from embrl_jax import GaussianSSM  # noqa: E402
 from embrl_jax.filters.particle import backward_simulation_smoother, bootstrap_particle_filter  # noqa: E402
 

@@ -17,9 +17,10 @@ import argparse
 import jax
 
 import envs
-from benchmarks._util import block, compile_seconds, interleaved_medians, machine
+from benchmarks.timing import block, compile_seconds, interleaved_medians, machine
 from embrl_jax import em, models, ppo
-from embrl_jax.train import TrainConfig, make_train, random_rollouts
+from embrl_jax.rollout import random_rollouts
+from embrl_jax.train import TrainConfig, make_train
 
 
 def time_run(env, config, seeds, repeats):

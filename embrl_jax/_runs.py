@@ -26,8 +26,6 @@ both are converted by the field's type annotation (``int``, ``float``,
 ((32, 32), None, False)
 >>> format_value((32, 32)), format_value(None), format_value(True)
 ('32,32', 'none', 'true')
->>> round(t_quantile(4), 3), round(t_quantile(1000), 2)
-(2.776, 1.96)
 """
 
 from __future__ import annotations
@@ -38,7 +36,6 @@ import dataclasses
 import datetime
 import io
 import json
-import math
 import os
 import sys
 import tempfile
@@ -46,20 +43,14 @@ import time
 import types
 import typing
 
+from embrl_jax.stats import describe, mean_interval
+
 CONFIG = "config.json"
 METRICS = "metrics.csv"
 CHECKPOINTS = "checkpoints"
 CURVE = "curve.png"
 COMPARE = "compare.json"
 FORMAT = "embrl-run/1"
-
-# t_{0.975, df} for df = 1..30, used without scipy; beyond, 1.96 (the normal quantile; t_{0.975, 31} = 2.04).
-_T975 = (
-    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
-    2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
-    2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
-)  # fmt: skip
-
 
 class RunError(ValueError):
     """A run folder or a setting that the command cannot use (exit code 2)."""
@@ -419,38 +410,6 @@ def truncate_metrics(path: str, last_step: int) -> int:
 # ---------------------------------------------------------------------- curves
 
 
-def t_quantile(df: int) -> float:
-    """The 0.975 quantile of Student's t with ``df`` degrees of freedom (scipy if present)."""
-    try:
-        from scipy import stats
-    except ImportError:
-        return _T975[df - 1] if df <= len(_T975) else 1.96
-    return float(stats.t.ppf(0.975, df))
-
-
-def mean_interval(values):
-    """Mean over axis 0 and the half-width of its 95% Student-t interval (0 for one sample)."""
-    import numpy as np
-
-    values = np.asarray(values, dtype=np.float64)
-    n = values.shape[0]
-    mean = values.mean(axis=0)
-    if n < 2:
-        return mean, np.zeros_like(mean)
-    return mean, t_quantile(n - 1) * values.std(axis=0, ddof=1) / math.sqrt(n)
-
-
-def describe(values) -> str:
-    """``mean +- half-width (mean, 95% t-interval over n seeds)`` of per-seed values, or the value of one seed."""
-    import numpy as np
-
-    values = np.asarray(values, dtype=np.float64)
-    if values.shape[0] == 1:
-        return f"{values[0]:.2f} (1 seed)"
-    mean, half = mean_interval(values)
-    return f"{mean:.2f} +- {half:.2f} (mean, 95% t-interval over {values.shape[0]} seeds)"
-
-
 class Curve(typing.NamedTuple):
     label: str
     env: str
@@ -596,7 +555,7 @@ class Plan(typing.NamedTuple):
 
     out: str
     run: Run
-    train: typing.Any  # make_train(env, run.config)
+    train: typing.Any  # a Trainer: make_trainer(env, run.config)
     resume: bool
     restore_step: int | None  # the checkpoint to continue from (None: from train.init)
     config_changed: bool  # a resume with a new num_outer_steps rewrites config.json
@@ -717,6 +676,39 @@ def make_out(out: str) -> None:
         raise RunError(f"cannot write to output folder {out}: {err.strerror or err}") from None
 
 
+def _start(plan: Plan, sharding, say) -> tuple[typing.Any, int]:
+    """The state a planned run starts from and its outer step: a fresh ``init`` (folder written) or a checkpoint."""
+    import jax
+
+    from embrl_jax import checkpoint
+
+    run, out = plan.run, plan.out
+    main = jax.process_index() == 0
+    metrics = os.path.join(out, METRICS)
+    if plan.restore_step is None:
+        barrier("embrl:checked")
+        if main:
+            make_out(out)
+            if not plan.resume:
+                write_run(out, run, created=datetime.datetime.now().isoformat(timespec="seconds"))
+            elif plan.config_changed:
+                write_run(out, run, created=run_created(out))
+            start_metrics(metrics)
+        barrier("embrl:started")
+        state, step = init_fn(run, plan.train, sharding)(), 0
+        checkpoint.save(os.path.join(out, CHECKPOINTS), 0, state, overwrite=True)
+    else:
+        state, step = restore_state(out, run, plan.train, sharding, plan.restore_step)
+        if main:
+            dropped = truncate_metrics(metrics, step)
+            if dropped:
+                say(f"embrl: note: dropped {dropped} metrics.csv row(s) past outer step {step}, the checkpoint resumed")
+            if plan.config_changed:
+                write_run(out, run, created=run_created(out))
+        barrier("embrl:resumed")
+    return state, step
+
+
 def execute(plan: Plan, devices_, keep: int = 3, combined: str | None = None) -> int:
     """Trains a planned run to its ``num_outer_steps`` in checkpointed chunks; returns the exit code.
 
@@ -738,27 +730,7 @@ def execute(plan: Plan, devices_, keep: int = 3, combined: str | None = None) ->
     ckpt_dir, metrics = os.path.join(out, CHECKPOINTS), os.path.join(out, METRICS)
     if note:
         say(f"embrl: note: {note}")
-    if plan.restore_step is None:
-        barrier("embrl:checked")
-        if main:
-            make_out(out)
-            if not plan.resume:
-                write_run(out, run, created=datetime.datetime.now().isoformat(timespec="seconds"))
-            elif plan.config_changed:
-                write_run(out, run, created=run_created(out))
-            start_metrics(metrics)
-        barrier("embrl:started")
-        state, step = init_fn(run, plan.train, sharding)(), 0
-        checkpoint.save(ckpt_dir, 0, state, overwrite=True)
-    else:
-        state, step = restore_state(out, run, plan.train, sharding, plan.restore_step)
-        if main:
-            dropped = truncate_metrics(metrics, step)
-            if dropped:
-                say(f"embrl: note: dropped {dropped} metrics.csv row(s) past outer step {step}, the checkpoint resumed")
-            if plan.config_changed:
-                write_run(out, run, created=run_created(out))
-        barrier("embrl:resumed")
+    state, step = _start(plan, sharding, say)
     say(
         f"embrl train: {config.method} on {run.env}, {run.seeds} seed(s) on {len(devices_)} device(s), outer steps "
         f"{step} -> {config.num_outer_steps} in chunks of {run.checkpoint_every}; run folder {out}"

@@ -8,7 +8,7 @@
     embrl eval RUN_DIR [--episodes 32] [--seed 0]
     embrl envs
 
-``train`` runs Algorithm 1 (``embrl_jax.train.make_train``) for all seeds in
+``train`` runs Algorithm 1 (``embrl_jax.train.make_trainer``) for all seeds in
 one ``jax.vmap``, the seed axis sharded over every device (replicated when
 the seed count does not divide the device count), in jit-compiled chunks of
 ``--checkpoint-every`` outer steps. Every ``TrainConfig`` field is a flag
@@ -61,7 +61,7 @@ import re
 import sys
 import typing
 
-from embrl_jax import _runs
+from embrl_jax import _runs, stats
 from embrl_jax._runs import RunError
 
 
@@ -238,9 +238,9 @@ def _env_kwargs(env_name: str, pairs: list[str] | None) -> dict:
 
 
 def _resolve_fresh(args):
-    """The ``Run``, task and ``train`` that the flags describe (RunError on bad input; nothing compiled)."""
+    """The ``Run``, task and ``Trainer`` that the flags describe (RunError on bad input; nothing compiled)."""
     import envs
-    from embrl_jax.train import METHODS, TrainConfig, make_train
+    from embrl_jax.train import METHODS, TrainConfig, make_trainer
 
     env_name = args.env or "pendulum"
     if env_name not in envs.names():
@@ -266,7 +266,7 @@ def _resolve_fresh(args):
         if estimator is not None and estimator != config.em_config.estimator:
             raise RunError(f"--em-estimator {estimator} contradicts --method {method}, which sets it")
         config = dataclasses.replace(config, em=config.em_config)  # record the estimator the method uses
-        train = make_train(env, config)
+        train = make_trainer(env, config)
     except RunError:
         raise
     except ValueError as err:
@@ -287,12 +287,12 @@ def _read_run(directory: str) -> _runs.Run:
 
 
 def _rebuild(run: _runs.Run):
-    """The task and ``train`` of a run read from config.json."""
-    from embrl_jax.train import make_train
+    """The task and ``Trainer`` of a run read from config.json."""
+    from embrl_jax.train import make_trainer
 
     try:
         env = _runs.make_env(run.env, run.env_constants)
-        return env, make_train(env, run.config)
+        return env, make_trainer(env, run.config)
     except RunError:
         raise
     except ValueError as err:
@@ -549,7 +549,7 @@ def _evaluate(args) -> int:
         print(f"{'seed':>4s} {'return':>10s} {'std':>8s} {'est. err':>9s}")
         for i in range(seeds):
             print(f"{i:4d} {np.mean(returns[i]):10.2f} {np.std(returns[i]):8.2f} {errors[i]:9.4f}")
-        print(f"{'all':>4s} {_runs.describe(np.mean(returns, axis=1))}")
+        print(f"{'all':>4s} {stats.describe(np.mean(returns, axis=1))}")
     return 0
 
 

@@ -209,7 +209,7 @@ class RecurrentObservationFns(NamedTuple):
     zero_carry: LSTMCarry  # (H,) zeros, the carry before an episode's first observation
     no_action: jax.Array  # (A,) zeros, the a_{-1} consumed with o_0
     update: Callable[[LSTMCarry, jax.Array, jax.Array], LSTMCarry]  # carry_{t-1}, a_{t-1} (A,), o_t (O,) -> carry_t
-    predict: Callable[[LSTMCarry, jax.Array, jax.Array], jax.Array]  # carry_t, o_t (O,), a_t (A,) -> (O,) mean of o_{t+1}
+    predict: Callable[[LSTMCarry, jax.Array, jax.Array], jax.Array]  # carry_t, o_t, a_t -> (O,) mean of o_{t+1}
     noise_std: jax.Array  # (O,) standard deviation of o_{t+1} around the mean
 
 

@@ -1,10 +1,13 @@
 """Running a policy on the true POMDP through an online filter (paper §V-E).
 
-The policy acts on the filter's belief mean ``mu_t = E[s_t | o_{0:t},
-a_{0:t-1}]``: an EKF (EK-EMBRL) or a bootstrap particle filter (P-EMBRL, TSR)
-run on the learned model; the OR baseline acts on the raw observation.
-Exploration during data collection adds Gaussian action noise (the paper's
-``N(0, 0.2 I)``: a covariance, so a standard deviation of ``sqrt(0.2)``);
+``run_policy`` is the one loop that runs a policy on a true system: every
+data collection, evaluation and reference rollout in the library goes
+through it. The policy acts on what an ``OnlineFilter`` makes of the
+observations so far: the belief mean of an EKF (EK-EMBRL) or of a bootstrap
+particle filter (P-EMBRL, TSR) run on the learned model, or the raw
+observation (OR, and memoryless controllers). Exploration during data
+collection adds Gaussian action noise (the paper's ``N(0, 0.2 I)``: a
+covariance, so a standard deviation of ``sqrt(0.2)``; see ``explore``);
 evaluation uses the deterministic policy.
 """
 
@@ -15,103 +18,155 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from embrl_jax.filters.kalman import ekf_init, ekf_step
-from embrl_jax.filters.particle import particle_moments, pf_init, pf_step
-from embrl_jax.ssm import GaussianSSM
+from embrl_jax.filters import online
+from embrl_jax.task import POMDP, TaskTrajectory, check_task
 
-ESTIMATORS = ("ekf", "pf", "none")
+PolicyFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+"""``policy_fn(key, x, t) -> action (A,)``: ``x`` is what the filter's
+summary gives (or the true state ``s_t`` with ``state_feedback=True``), ``t``
+the time index as an int32 scalar."""
 
 
 class Execution(NamedTuple):
-    """One episode on the true system."""
+    """One episode on the true system: a ``TaskTrajectory`` plus what the policy saw."""
 
     states: jax.Array  # (T+1, D) true states
     observations: jax.Array  # (T+1, *obs_shape)
     actions: jax.Array  # (T, A) applied (clipped) actions
-    rewards: jax.Array  # (T,) true rewards
-    beliefs: jax.Array  # (T+1, X) what the policy saw: belief means (X = D) or observations (X = O)
+    rewards: jax.Array  # (T,) true rewards r(s_t, a_t, s_{t+1})
+    beliefs: jax.Array  # (T+1, X) the filter's summary after each observation (belief means, or observations)
+
+    def trajectory(self) -> TaskTrajectory:
+        """The episode without the beliefs."""
+        return TaskTrajectory(self.states, self.observations, self.actions, self.rewards)
 
 
-def _belief_mean(estimator: str, belief, observation):
-    if estimator == "ekf":
-        return belief.mean
-    if estimator == "pf":
-        return particle_moments(belief.particles[None], belief.log_weights[None])[0][0]
-    return observation
+class _Carry(NamedTuple):
+    """Carry of ``run_policy``'s scan."""
+
+    state: jax.Array  # (D,) s_t
+    belief: object  # the filter's belief after o_t
+
+
+def explore(act_fn: Callable[[jax.Array], jax.Array], exploration_cov: float) -> PolicyFn:
+    """A ``PolicyFn`` that adds ``N(0, exploration_cov I)`` noise to a deterministic ``act_fn(x) -> (A,)``."""
+    scale = jnp.sqrt(exploration_cov)
+
+    def policy_fn(key, x, t):
+        del t
+        action = act_fn(x)
+        return action + scale * jax.random.normal(key, action.shape, action.dtype)
+
+    return policy_fn
 
 
 def run_policy(
     key: jax.Array,
-    env,
-    act_fn: Callable[[jax.Array], jax.Array],
-    estimator: str,
-    ssm: GaussianSSM | None = None,
+    env: POMDP,
+    policy_fn: PolicyFn,
+    online_filter: online.OnlineFilter | None = None,
     *,
-    num_particles: int = 256,
-    exploration_cov: float = 0.0,
     horizon: int | None = None,
+    state_feedback: bool = False,
 ) -> Execution:
-    """Runs ``act_fn`` on ``env`` for one episode, through an online filter.
+    """Runs ``policy_fn`` on ``env`` for one episode through ``online_filter`` (one ``lax.scan``).
+
+    At each step ``t = 0..T-1``: ``a_t = clip(policy_fn(key_t, x_t, t))``
+    with ``x_t = summary(b_t)`` (or ``s_t``), ``s_{t+1} = env.transition(.,
+    s_t, a_t)``, ``o_{t+1} = env.observe(., s_{t+1})``, ``r_t =
+    env.reward(s_t, a_t, s_{t+1})``, ``b_{t+1} = step(., b_t, a_t,
+    o_{t+1})``. ``terminal`` is not consulted: every episode has exactly
+    ``T`` steps. Pure and jittable; ``jax.vmap`` it over keys for a batch.
 
     Args:
       key: PRNG key.
-      env: the true task (``init``, ``transition``, ``observe``, ``reward``,
-        ``action_low``, ``action_high``, ``horizon``, optionally
-        ``observation_log_prob``).
-      act_fn: ``x (X,) -> a (A,)``, the (deterministic) policy.
-      estimator: ``"ekf"``, ``"pf"`` or ``"none"`` (act on observations).
-      ssm: the model the filter runs on (unused with ``"none"``).
-      num_particles: particles of the online PF.
-      exploration_cov: variance of the Gaussian action noise (0: none).
-      horizon: episode length; default ``env.horizon``.
+      env: the true task.
+      policy_fn: ``policy_fn(key, x, t) -> (A,)``.
+      online_filter: the estimator the policy acts through; default
+        ``online.observations()`` (act on the raw observation).
+      horizon: ``T``; default ``env.horizon``.
+      state_feedback: give ``policy_fn`` the true state instead of the
+        filter's summary (oracle controllers, references, tests).
 
     Returns:
-      ``Execution``.
+      ``Execution``; actions are recorded as applied (clipped).
+
+    Raises:
+      ValueError: when ``env`` does not implement the protocol, ``horizon <
+        1`` or ``policy_fn`` returns an action of the wrong shape (at trace time).
+
+    >>> import jax, envs
+    >>> env = envs.make("pendulum", horizon=5)
+    >>> ex = run_policy(jax.random.PRNGKey(0), env, lambda k, x, t: -x[:1], online.ekf(env.true_ssm()))
+    >>> ex.states.shape, ex.actions.shape, ex.beliefs.shape  # beliefs: the EKF's means
+    ((6, 2), (5, 1), (6, 2))
     """
-    if estimator not in ESTIMATORS:
-        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-    if estimator != "none" and ssm is None:
-        raise ValueError(f"estimator {estimator!r} needs the ssm its filter runs on")
+    check_task(env)
+    online_filter = online.observations() if online_filter is None else online_filter
     horizon = int(env.horizon if horizon is None else horizon)
-    obs_log_prob = getattr(env, "observation_log_prob", None)
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    act_dim = int(env.action_dim)
     low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
     key_init, key_obs, key_filter, key_steps = jax.random.split(key, 4)
     state0 = env.init(key_init)
     obs0 = env.observe(key_obs, state0)
-    if estimator == "ekf":
-        belief0 = ekf_init(ssm, obs0)
-    elif estimator == "pf":
-        belief0 = pf_init(key_filter, ssm, obs0, num_particles, observation_log_prob=obs_log_prob)
-    else:
-        belief0 = obs0
+    belief0 = online_filter.init(key_filter, obs0)
 
-    def _step(carry, key_t):
-        """Acts on the belief mean, steps the true system, updates the belief."""
-        state, belief, obs = carry
-        key_noise, key_trans, key_observe, key_pf = jax.random.split(key_t, 4)
-        x = _belief_mean(estimator, belief, obs)
-        action = act_fn(x)
-        noise = jnp.sqrt(exploration_cov) * jax.random.normal(key_noise, action.shape, action.dtype)
-        action = jnp.clip(action + noise, low, high).astype(state.dtype)
-        nxt = env.transition(key_trans, state, action)
+    def _step(carry: _Carry, inputs):
+        """Acts on the belief summary, steps the true system, updates the belief."""
+        key_t, t = inputs
+        key_policy, key_trans, key_observe, key_update = jax.random.split(key_t, 4)
+        x = carry.state if state_feedback else online_filter.summary(carry.belief)
+        action = jnp.asarray(policy_fn(key_policy, x, t))
+        if action.shape != (act_dim,):
+            raise ValueError(
+                f"policy_fn must return an action of shape (action_dim,) = ({act_dim},), got {action.shape}"
+            )
+        action = jnp.clip(action, low, high).astype(carry.state.dtype)
+        nxt = env.transition(key_trans, carry.state, action)
         nxt_obs = env.observe(key_observe, nxt)
-        reward = env.reward(state, action, nxt)
-        if estimator == "ekf":
-            belief = ekf_step(ssm, belief, action, nxt_obs)
-        elif estimator == "pf":
-            belief = pf_step(key_pf, ssm, belief, action, nxt_obs, observation_log_prob=obs_log_prob)
-        else:
-            belief = nxt_obs
-        return (nxt, belief, nxt_obs), (nxt, nxt_obs, action, reward, _belief_mean(estimator, belief, nxt_obs))
+        reward = env.reward(carry.state, action, nxt)
+        belief = online_filter.step(key_update, carry.belief, action, nxt_obs)
+        return _Carry(nxt, belief), (nxt, nxt_obs, action, reward, online_filter.summary(belief))
 
-    _, (states, observations, actions, rewards, beliefs) = jax.lax.scan(
-        _step, (state0, belief0, obs0), jax.random.split(key_steps, horizon)
-    )
-    belief_mean0 = _belief_mean(estimator, belief0, obs0)
+    steps = (jax.random.split(key_steps, horizon), jnp.arange(horizon, dtype=jnp.int32))
+    _, (states, observations, actions, rewards, beliefs) = jax.lax.scan(_step, _Carry(state0, belief0), steps)
     return Execution(
         states=jnp.concatenate([state0[None], states]),
         observations=jnp.concatenate([obs0[None], observations]),
         actions=actions,
         rewards=rewards,
-        beliefs=jnp.concatenate([belief_mean0[None], beliefs]),
+        beliefs=jnp.concatenate([online_filter.summary(belief0)[None], beliefs]),
     )
+
+
+def rollout(
+    key: jax.Array,
+    env: POMDP,
+    policy_fn: PolicyFn,
+    *,
+    horizon: int | None = None,
+    state_feedback: bool = False,
+) -> TaskTrajectory:
+    """``run_policy`` without a filter, as a ``TaskTrajectory``: the policy sees ``o_t`` (or ``s_t``).
+
+    >>> import jax, envs
+    >>> env = envs.make("pendulum", horizon=5)
+    >>> traj = rollout(jax.random.PRNGKey(0), env, lambda k, o, t: -o[:1])
+    >>> traj.states.shape, traj.actions.shape, traj.rewards.shape
+    ((6, 2), (5, 1), (5,))
+    """
+    return run_policy(key, env, policy_fn, horizon=horizon, state_feedback=state_feedback).trajectory()
+
+
+def random_rollouts(env: POMDP, key: jax.Array, num_episodes: int) -> TaskTrajectory:
+    """``num_episodes`` episodes of uniformly random actions on the true system (a batched ``TaskTrajectory``)."""
+    low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
+    policy = lambda k, o, t: jax.random.uniform(k, low.shape, minval=low, maxval=high)
+    return jax.vmap(lambda k: rollout(k, env, policy))(jax.random.split(key, num_episodes))
+
+
+def random_return(env: POMDP, key: jax.Array, num_episodes: int = 32) -> jax.Array:
+    """Mean return of uniformly random actions on the true system (the normalization's zero)."""
+    return jnp.mean(jnp.sum(random_rollouts(env, key, num_episodes).rewards, axis=-1))

@@ -1,4 +1,4 @@
-"""The task protocol (a POMDP with a known Gaussian structure) and policy rollouts.
+"""The task protocol: a POMDP with a known Gaussian structure, and the trajectory it produces.
 
 A task is the true environment an EMBRL learner interacts with. It is an
 immutable object (its constants are the fields of a frozen dataclass, so it is
@@ -21,7 +21,7 @@ A)`` and ``rewards (T,)`` with ``r_t = r(s_t, a_t, s_{t+1})``.
 
 The built-in tasks live in the top-level ``envs`` package
 (``envs.make("pendulum")``); any object with these attributes works with
-``rollout`` and the rest of the library.
+``embrl_jax.rollout`` and the rest of the library.
 """
 
 from __future__ import annotations
@@ -33,11 +33,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from embrl_jax.ssm import GaussianSSM
-
-PolicyFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
-"""``policy_fn(key, x, t) -> action (A,)``: ``x`` is the observation ``o_t``
-(or the true state ``s_t`` with ``state_feedback=True``), ``t`` an int32 scalar."""
-
 
 @runtime_checkable
 class POMDP(Protocol):
@@ -123,13 +118,6 @@ class TaskTrajectory(NamedTuple):
     rewards: jax.Array  # (T,) r(s_t, a_t, s_{t+1})
 
 
-class _RolloutCarry(NamedTuple):
-    """Carry of ``rollout``'s scan."""
-
-    state: jax.Array  # (D,) s_t
-    observation: jax.Array  # obs_shape, o_t
-
-
 def obs_shape(env: POMDP) -> tuple[int, ...]:
     """The shape of one observation of ``env``: ``env.obs_shape``, else ``(obs_dim,)``."""
     return tuple(getattr(env, "obs_shape", (env.obs_dim,)))
@@ -171,84 +159,3 @@ def check_task(env: POMDP) -> None:
     for what, out, want in checks:
         if tuple(out.shape) != want:
             raise ValueError(f"{type(env).__name__}.{what} must return shape {want}, got {tuple(out.shape)}")
-
-
-def rollout(
-    key: jax.Array,
-    env: POMDP,
-    policy_fn: PolicyFn,
-    *,
-    horizon: int | None = None,
-    state_feedback: bool = False,
-) -> TaskTrajectory:
-    """Rolls out ``policy_fn`` on ``env`` for the full horizon (one ``lax.scan``).
-
-    At each step ``t = 0..T-1``: ``a_t = clip(policy_fn(key_t, o_t, t))``,
-    ``s_{t+1} = env.transition(., s_t, a_t)``, ``o_{t+1} = env.observe(.,
-    s_{t+1})``, ``r_t = env.reward(s_t, a_t, s_{t+1})``. ``terminal`` is not
-    consulted: every trajectory has exactly ``T`` steps. The function is pure
-    and jittable; ``jax.vmap`` it over keys for a batch (``env`` and
-    ``policy_fn`` travel by closure).
-
-    Args:
-      key: PRNG key.
-      env: the task.
-      policy_fn: ``policy_fn(key, x, t) -> (A,)``, ``x`` the current
-        observation (or true state, see ``state_feedback``) and ``t`` the time
-        index as an int32 scalar. A policy on a filter belief runs the filter
-        itself (see ``embrl_jax.rollout``); this one is memoryless.
-      horizon: ``T``; defaults to ``env.horizon``.
-      state_feedback: give ``policy_fn`` the true state ``s_t`` instead of the
-        observation (oracle controllers, reference returns, tests).
-
-    Returns:
-      ``TaskTrajectory(states (T+1, D), observations (T+1, *obs_shape),
-      actions (T, A), rewards (T,))``; actions are recorded as applied
-      (clipped).
-
-    Raises:
-      ValueError: when ``env`` does not implement the protocol or
-        ``policy_fn`` returns an action of the wrong shape (at trace time).
-
-    >>> import jax, envs
-    >>> from embrl_jax.task import rollout
-    >>> env = envs.make("pendulum", horizon=5)
-    >>> traj = rollout(jax.random.PRNGKey(0), env, lambda k, o, t: -o[:1])
-    >>> traj.states.shape, traj.actions.shape, traj.rewards.shape
-    ((6, 2), (5, 1), (5,))
-    """
-    check_task(env)
-    horizon = int(env.horizon if horizon is None else horizon)
-    if horizon < 1:
-        raise ValueError(f"horizon must be >= 1, got {horizon}")
-    act_dim = int(env.action_dim)
-    low = jnp.asarray(env.action_low)
-    high = jnp.asarray(env.action_high)
-    key_init, key_obs, key_steps = jax.random.split(key, 3)
-    state0 = env.init(key_init)
-    obs0 = env.observe(key_obs, state0)
-
-    def _step(carry: _RolloutCarry, inputs):
-        """Acts on o_t (or s_t), then samples s_{t+1}, o_{t+1} and r_t."""
-        key_t, t = inputs
-        key_policy, key_trans, key_observe = jax.random.split(key_t, 3)
-        x = carry.state if state_feedback else carry.observation
-        action = jnp.asarray(policy_fn(key_policy, x, t))
-        if action.shape != (act_dim,):
-            raise ValueError(
-                f"policy_fn must return an action of shape (action_dim,) = ({act_dim},), got {action.shape}"
-            )
-        action = jnp.clip(action, low, high).astype(carry.state.dtype)
-        nxt = env.transition(key_trans, carry.state, action)
-        obs = env.observe(key_observe, nxt)
-        reward = env.reward(carry.state, action, nxt)
-        return _RolloutCarry(nxt, obs), (nxt, obs, action, reward)
-
-    steps = (jax.random.split(key_steps, horizon), jnp.arange(horizon, dtype=jnp.int32))
-    _, (states, observations, actions, rewards) = jax.lax.scan(_step, _RolloutCarry(state0, obs0), steps)
-    return TaskTrajectory(
-        states=jnp.concatenate([state0[None], states]),
-        observations=jnp.concatenate([obs0[None], observations]),
-        actions=actions,
-        rewards=rewards,
-    )

@@ -11,29 +11,29 @@ Each outer step (one ``lax.scan`` iteration)::
         s' ~ N(s + net(s, a), Q_phi), the task's reward (or the learned one)
     evaluate the deterministic policy through its filter on the true system
 
-The methods differ only in their model step and in what the policy sees: the
-belief mean of a particle filter (``p-embrl``, ``tsr``) or an EKF
-(``ek-embrl``) run on the learned model, or the raw observation (``or``).
-``train`` is pure: ``jax.jit(train)`` compiles it once and ``jax.vmap(train)``
-runs seeds side by side. ``train_chunk`` advances a ``TrainState`` by a fixed
-number of outer steps with the same step function, for drivers that
-checkpoint between chunks.
+The methods differ only in their ``ModelLearner`` (``embrl_jax.learners``):
+how the model learns, the MDP the policy trains in, and what the policy sees
+on the true system (the belief mean of a particle filter for ``p-embrl`` and
+``tsr``, of an EKF for ``ek-embrl``, the raw observation for ``or``). The
+loop looks the method up once. ``train`` is pure: ``jax.jit(train)`` compiles
+it once and ``jax.vmap(train)`` runs seeds side by side. ``Trainer.chunk``
+advances a ``TrainState`` by a fixed number of outer steps with the same step
+function, for drivers that checkpoint between chunks.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from types import SimpleNamespace
-from typing import NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from embrl_jax import buffer as replay
-from embrl_jax import em, models, ppo
-from embrl_jax.rollout import run_policy
-
-METHODS = ("p-embrl", "ek-embrl", "tsr", "or")
+from embrl_jax import em, ppo
+from embrl_jax.learners import METHODS, make_learner
+from embrl_jax.rollout import Execution, explore, run_policy
+from embrl_jax.task import TaskTrajectory
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,7 +41,8 @@ class TrainConfig:
     """Settings of one EMBRL run. Defaults are our choices, sized for a CPU.
 
     Attributes:
-      method: ``"p-embrl"``, ``"ek-embrl"``, ``"tsr"`` or ``"or"``.
+      method: a name in ``learners.METHODS``: ``"p-embrl"``, ``"ek-embrl"``,
+        ``"tsr"``, ``"or"``, or ``"true-model"`` (no learning; an upper reference).
       num_outer_steps: outer iterations of Algorithm 1.
       trajectories_per_step: real episodes collected per outer step.
       buffer_capacity: trajectories kept (oldest overwritten).
@@ -108,25 +109,11 @@ class TrainConfig:
         """The model-learning settings with the estimator the method implies."""
         return dataclasses.replace(self.em, estimator="ekf" if self.method == "ek-embrl" else "pf")
 
-    @property
-    def execution_estimator(self) -> str:
-        """The online filter that runs the policy."""
-        return {"p-embrl": "pf", "tsr": "pf", "ek-embrl": "ekf", "or": "none"}[self.method]
-
-
-class Stored(NamedTuple):
-    """What the buffer keeps of a trajectory."""
-
-    states: jax.Array  # (T+1, D) true states (TSR trains on them; metrics use them)
-    observations: jax.Array  # (T+1, *obs_shape)
-    actions: jax.Array  # (T, A)
-    rewards: jax.Array  # (T,)
-
 
 class TrainState(NamedTuple):
     """Everything carried between outer steps."""
 
-    model: em.EMState
+    model: Any  # the learner's model state (em.EMState for the methods of the paper)
     policy: ppo.PPOState
     buffer: replay.ReplayBuffer
     key: jax.Array
@@ -145,134 +132,78 @@ class Metrics(NamedTuple):
     ppo_return: jax.Array  # mean episode return inside the learned model in the last PPO update
 
 
-def _model_dim(env, config: TrainConfig) -> int:
-    return env.obs_dim if config.method == "or" else env.state_dim
+class Trainer(NamedTuple):
+    """Algorithm 1 for one task and config, as pure functions (``num_outer_steps`` arguments are static)."""
+
+    init: Callable[[jax.Array], TrainState]  # key -> TrainState
+    chunk: Callable[[TrainState, int], tuple[TrainState, Metrics]]  # advance by n outer steps
+    train: Callable[[jax.Array], tuple[TrainState, Metrics]]  # key -> after config.num_outer_steps
+    evaluate: Callable[[jax.Array, TrainState, int], tuple[jax.Array, jax.Array]]  # key, state, episodes
 
 
-def _or_known_parts(env):
-    """The OR model's 'state' is the observation: its initial distribution and identity observation."""
-    ssm = env.true_ssm()
-    mean0 = ssm.observation_fn(jnp.asarray(env.init_mean))
-    jac = jax.jacfwd(ssm.observation_fn)(jnp.asarray(env.init_mean))
-    cov0 = jac @ jnp.asarray(env.init_cov) @ jac.T + jnp.asarray(env.observation_cov)
-    obs_dim = mean0.shape[-1]
-    return SimpleNamespace(
-        observation_fn=lambda s: s,
-        observation_cov=jnp.eye(obs_dim),
-        init_mean=mean0,
-        init_cov=cov0,
-    )
-
-
-def make_train(env, config: TrainConfig):
-    """Builds Algorithm 1 for a task.
+def make_trainer(env, config: TrainConfig) -> Trainer:
+    """Builds Algorithm 1 for a task: the method's learner is looked up once, in ``learners.LEARNERS``.
 
     Args:
       env: a task implementing ``embrl_jax.task.POMDP``.
       config: settings.
 
     Returns:
-      ``train(key) -> (TrainState, Metrics)``, running ``num_outer_steps``
-      outer steps; its attributes ``train.init(key) -> TrainState`` and
-      ``train.chunk(state, num_outer_steps) -> (TrainState, Metrics)`` share
-      the same step (``num_outer_steps`` static).
+      ``Trainer(init, chunk, train, evaluate)``: ``train(key) -> (TrainState,
+      Metrics)`` runs ``num_outer_steps`` outer steps, ``init(key) ->
+      TrainState`` and ``chunk(state, num_outer_steps) -> (TrainState,
+      Metrics)`` share its step; ``evaluate(key, state, num_episodes)`` runs
+      the deterministic policy through its filter on the true system.
     """
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
-    if config.method == "or" and tuple(getattr(env, "obs_shape", (env.obs_dim,))) != (env.obs_dim,):
-        raise ValueError(
-            f"method 'or' models observations as states and needs a flat observation of shape ({env.obs_dim},); "
-            f"this task's observations have shape {tuple(env.obs_shape)}"
-        )
-    em_config = config.em_config
-    estimator = config.execution_estimator
-    model_dim = _model_dim(env, config)
-    known = _or_known_parts(env) if config.method == "or" else env
-    learn_reward = (not env.reward_known) or (config.method == "or" and env.obs_dim != env.state_dim)
+    learner = make_learner(env, config)
     horizon = int(env.horizon)
 
-    def reward_of(model_state: em.EMState):
-        if learn_reward:
-            return models.reward_fn(model_state.reward)
-        return env.reward
-
-    def execution_ssm(model_state: em.EMState):
-        noise = em.filter_noise(model_state.dynamics, em_config, model_state.step)
-        return models.dynamics_ssm(model_state.dynamics, known, noise=noise)
-
-    def act(policy_state):
-        return lambda x: ppo.policy_action(policy_state, x)
-
-    def episodes(key, state: TrainState, num, exploration_cov):
-        ssm = execution_ssm(state.model) if estimator != "none" else None
-        keys = jax.random.split(key, num)
-        return jax.vmap(
-            lambda k: run_policy(
-                k,
-                env,
-                act(state.policy),
-                estimator,
-                ssm,
-                num_particles=config.execution_particles,
-                exploration_cov=exploration_cov,
-            )
-        )(keys)
+    def episodes(key, state: TrainState, num: int, exploration_cov: float | None) -> Execution:
+        """``num`` episodes on the true system through the learner's filter (exploring when a covariance is given)."""
+        act = lambda x: ppo.policy_action(state.policy, x)
+        policy_fn = (lambda k, x, t: act(x)) if exploration_cov is None else explore(act, exploration_cov)
+        online_filter = learner.online_filter(state.model)
+        return jax.vmap(lambda k: run_policy(k, env, policy_fn, online_filter))(jax.random.split(key, num))
 
     def init(key: jax.Array) -> TrainState:
         key_model, key_policy, key_state = jax.random.split(key, 3)
-        model_state = em.em_init(key_model, env, em_config, state_dim=model_dim)
-        policy_state = ppo.ppo_init(key_policy, config.ppo, model_dim, env.action_dim)
+        model_state = learner.init(key_model)
+        policy_state = ppo.ppo_init(key_policy, config.ppo, learner.policy_dim, env.action_dim)
         # Only the trajectory's shapes are needed: trace one episode, do not run it.
-        shapes = jax.eval_shape(lambda: episodes(key, TrainState(model_state, policy_state, None, key, 0), 1, 0.0))
-        example = Stored(*(jnp.zeros(x.shape[1:], x.dtype) for x in shapes[:4]))
+        shapes = jax.eval_shape(lambda: episodes(key, TrainState(model_state, policy_state, None, key, 0), 1, None))
+        example = TaskTrajectory(*(jnp.zeros(x.shape[1:], x.dtype) for x in shapes.trajectory()))
         buf = replay.buffer_init(example, config.buffer_capacity)
         return TrainState(model_state, policy_state, buf, key_state, jnp.zeros((), jnp.int32))
 
-    def model_step(key, model_state, buf):
-        batch = replay.buffer_sample(key, buf, config.batch_size)
-        key_step = jax.random.fold_in(key, 1)
-        if config.method == "tsr":
-            return em.regression_step(
-                key_step, model_state, batch.states, batch.actions, batch.rewards, em_config, learn_reward
-            )
-        if config.method == "or":
-            return em.regression_step(
-                key_step, model_state, batch.observations, batch.actions, batch.rewards, em_config, learn_reward
-            )
-        return em.model_learning_step(
-            key_step, model_state, em.Batch(batch.observations, batch.actions, batch.rewards), env, em_config
-        )
+    def estimation_error(evals: Execution) -> jax.Array:
+        if not learner.estimates_state:
+            return jnp.asarray(jnp.nan, evals.rewards.dtype)
+        return jnp.mean((evals.beliefs - evals.states) ** 2)
 
     def outer_step(state: TrainState, _) -> tuple[TrainState, Metrics]:
         """Collect, learn the model, optimize the policy in it, evaluate."""
         key, key_collect, key_model, key_ppo, key_eval = jax.random.split(state.key, 5)
-        data = episodes(key_collect, state, config.trajectories_per_step, config.exploration_cov)
-        buf = replay.buffer_add(state.buffer, Stored(data.states, data.observations, data.actions, data.rewards))
+        data = episodes(key_collect, state, config.trajectories_per_step, config.exploration_cov).trajectory()
+        buf = replay.buffer_add(state.buffer, data)
 
         def _model(model_state, k):
             """One model-learning step on a batch from the buffer."""
-            return model_step(k, model_state, buf)
+            batch = replay.buffer_sample(k, buf, config.batch_size)
+            return learner.step(jax.random.fold_in(k, 1), model_state, batch)
 
         model_state, infos = jax.lax.scan(_model, state.model, jax.random.split(key_model, config.model_steps))
-
-        ssm = models.dynamics_ssm(model_state.dynamics, known)
-        mdp = ppo.mdp_from_ssm(ssm, reward_of(model_state), horizon, env.action_low, env.action_high)
-        policy_state, ppo_info = ppo.ppo_train(key_ppo, state.policy, mdp, config.ppo)
+        policy_state, ppo_info = ppo.ppo_train(key_ppo, state.policy, learner.mdp(model_state), config.ppo)
 
         new_state = TrainState(model_state, policy_state, buf, key, state.outer_step + 1)
-        evals = episodes(key_eval, new_state, config.eval_episodes, 0.0)
-        if config.method == "or" and env.obs_dim != env.state_dim:
-            # An observation-space model has no state-space error to report.
-            model_error = estimation_error = jnp.asarray(jnp.nan, evals.rewards.dtype)
-        else:
-            model_error = em.one_step_error(model_state.dynamics, data.states, data.actions)
-            estimation_error = jnp.mean((evals.beliefs - evals.states) ** 2)
+        evals = episodes(key_eval, new_state, config.eval_episodes, None)
         metrics = Metrics(
             env_steps=(new_state.outer_step * config.trajectories_per_step * horizon).astype(jnp.int32),
             eval_return=jnp.mean(jnp.sum(evals.rewards, axis=-1)),
-            model_error=model_error,
-            estimation_error=estimation_error,
-            elbo=infos.elbo_after[-1],
+            model_error=learner.model_error(model_state, data),
+            estimation_error=estimation_error(evals),
+            elbo=infos.elbo[-1],
             accept_rate=jnp.mean(infos.accept_rate),
             ppo_return=jnp.nanmean(ppo_info.episode_return[-5:]),
         )
@@ -287,37 +218,22 @@ def make_train(env, config: TrainConfig):
     def evaluate(key: jax.Array, state: TrainState, num_episodes: int) -> tuple[jax.Array, jax.Array]:
         """Deterministic episodes of ``state``'s policy on the true system, through its filter.
 
-        Args:
-          key: PRNG key.
-          state: a ``TrainState`` (e.g. restored from a checkpoint).
-          num_episodes: episodes to run (static).
-
         Returns:
-          ``(returns, estimation_error)``: the episode returns ``(num_episodes,)``
-          and the mean squared error of the belief mean against the true state
-          ``()`` (NaN for OR on a task whose observations are not states).
+          ``(returns (num_episodes,), estimation_error ())``: the episode
+          returns and the mean squared error of the belief mean against the
+          true state (NaN where the policy's input is not a state estimate).
         """
-        evals = episodes(key, state, num_episodes, 0.0)
-        returns = jnp.sum(evals.rewards, axis=-1)
-        if config.method == "or" and env.obs_dim != env.state_dim:
-            return returns, jnp.asarray(jnp.nan, returns.dtype)
-        return returns, jnp.mean((evals.beliefs - evals.states) ** 2)
+        evals = episodes(key, state, num_episodes, None)
+        return jnp.sum(evals.rewards, axis=-1), estimation_error(evals)
 
-    train.evaluate = evaluate
-    train.init = init
-    train.chunk = chunk
-    return train
+    return Trainer(init=init, chunk=chunk, train=train, evaluate=evaluate)
 
 
-def random_rollouts(env, key: jax.Array, num_episodes: int):
-    """``num_episodes`` episodes of uniformly random actions on the true system (a batched ``Trajectory``)."""
-    from embrl_jax.task import rollout
+def make_train(env, config: TrainConfig) -> Callable[[jax.Array], tuple[TrainState, Metrics]]:
+    """``make_trainer(env, config).train``: ``train(key) -> (TrainState, Metrics)``, jittable and vmappable.
 
-    low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
-    policy = lambda k, o, t: jax.random.uniform(k, low.shape, minval=low, maxval=high)
-    return jax.vmap(lambda k: rollout(k, env, policy))(jax.random.split(key, num_episodes))
-
-
-def random_return(env, key: jax.Array, num_episodes: int = 32) -> jax.Array:
-    """Mean return of uniformly random actions on the true system (the normalization's zero)."""
-    return jnp.mean(jnp.sum(random_rollouts(env, key, num_episodes).rewards, axis=-1))
+    Args:
+      env: a task implementing ``embrl_jax.task.POMDP``.
+      config: settings.
+    """
+    return make_trainer(env, config).train

@@ -9,14 +9,17 @@ constants changed, ``names()`` lists the registered tasks.
 >>> env.obs_noise, env.state_dim, env.horizon
 (0.5, 2, 100)
 
-The brax adapters (``envs.brax_interop``) are imported on demand, so this
-package does not load brax.
+``rk4`` and ``body_velocity_step`` are the integrators the tasks share
+(public for experiments that rebuild a task's kinematics). The brax adapters
+(``envs.brax_interop``) are imported on demand, so this package does not load
+brax.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+from envs._base import body_velocity_step, rk4
 from envs.diff_drive import DiffDrive
 from envs.landmark_nav import LandmarkNav
 from envs.lidar_nav import LidarNav
@@ -67,6 +70,8 @@ def make(name: str, **overrides):
 
 
 __all__ = [
+    "body_velocity_step",
+    "rk4",
     "DiffDrive",
     "LandmarkNav",
     "LidarNav",

@@ -124,7 +124,7 @@ class BraxEnv(brax_env_base.Env):
 
 
 @functools.lru_cache(maxsize=None)
-def _load(name: str, backend: str):
+def load_brax_env(name: str, backend: str):
     """Builds (once per name and backend) a brax environment."""
     return brax_envs.get_environment(name, backend=backend)
 
@@ -223,7 +223,7 @@ class BraxPOMDP:
                 f"(built-in: {', '.join(_SPECS)}); pass reward_fn"
             )
         try:
-            env = _load(self.env_name, self.backend)
+            env = load_brax_env(self.env_name, self.backend)
         except KeyError as err:
             raise ValueError(f"BraxPOMDP: unknown brax environment {self.env_name!r}") from err
         nq, nv = env.sys.q_size(), env.sys.qd_size()

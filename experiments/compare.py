@@ -21,9 +21,10 @@ import jax
 import numpy as np
 
 import envs
-from benchmarks._util import machine
-from embrl_jax._runs import mean_interval
-from embrl_jax.train import TrainConfig, make_train, random_return
+from benchmarks.timing import machine
+from embrl_jax.stats import mean_interval
+from embrl_jax.rollout import random_return
+from embrl_jax.train import TrainConfig, make_train
 
 
 def interval(values):

@@ -52,10 +52,10 @@ import numpy as np
 import optax
 
 import envs
-from envs._base import body_velocity_step
+from envs import body_velocity_step
 from envs.diff_drive import wheel_kinematics
 from embrl_jax.filters.kalman import extended_kalman_filter
-from embrl_jax.train import random_rollouts
+from embrl_jax.rollout import random_rollouts
 from experiments import positive_int
 
 

@@ -52,7 +52,7 @@ import numpy as np
 import envs
 from embrl_jax import em, models
 from embrl_jax.filters.kalman import extended_kalman_filter
-from embrl_jax.train import random_rollouts
+from embrl_jax.rollout import random_rollouts
 from experiments import positive_int
 
 METHODS = ("ek-embrl", "p-embrl", "tsr", "or", "oracle")

@@ -10,14 +10,14 @@ import pytest
 
 import envs
 from embrl_jax import checkpoint
-from embrl_jax.train import make_train
+from embrl_jax.train import make_trainer
 from tests.test_train import TINY
 
 
 @pytest.fixture(scope="module")
 def setup():
     env = envs.make("pendulum", horizon=10)
-    train = make_train(env, TINY)
+    train = make_trainer(env, TINY)
     return env, train, jax.jit(train.chunk, static_argnums=1)
 
 
@@ -55,10 +55,10 @@ def test_mismatched_checkpoint_is_caught_from_metadata(tmp_path, setup):
 
     env, train, _ = setup
     checkpoint.save(tmp_path, 1, train.init(jax.random.key(0)))
-    wider = make_train(env, dataclasses.replace(TINY, em=dataclasses.replace(TINY.em, hidden=(16, 8))))
+    wider = make_trainer(env, dataclasses.replace(TINY, em=dataclasses.replace(TINY.em, hidden=(16, 8))))
     with pytest.raises(checkpoint.CheckpointError, match=r"Dense_0.bias is \(8,\) float32 where \(16,\) float32"):
         checkpoint.restore(tmp_path, wider.init(jax.random.key(0)))
-    deeper = make_train(env, dataclasses.replace(TINY, em=dataclasses.replace(TINY.em, hidden=(8, 8, 8))))
+    deeper = make_trainer(env, dataclasses.replace(TINY, em=dataclasses.replace(TINY.em, hidden=(8, 8, 8))))
     with pytest.raises(checkpoint.CheckpointError, match="different structure than the expected state: it lacks"):
         checkpoint.restore(tmp_path, deeper.init(jax.random.key(0)))
 

@@ -8,7 +8,7 @@ import pytest
 import envs
 from embrl_jax import em, models
 from embrl_jax.filters.kalman import extended_kalman_smoother
-from embrl_jax.task import rollout
+from embrl_jax.rollout import rollout
 from tests.compiling import optimized_jit
 
 

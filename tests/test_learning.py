@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 import envs
-from embrl_jax.train import TrainConfig, make_train, random_return
+from embrl_jax.rollout import random_return
+from embrl_jax.train import TrainConfig, make_train
 from tests.compiling import optimized_jit
 
 BUDGET = TrainConfig(num_outer_steps=4, eval_episodes=16)

@@ -121,24 +121,6 @@ def test_torn_and_surplus_rows_are_dropped(tmp_path):
         _runs.read_metrics(path)
 
 
-def test_t_quantile_matches_scipy_and_the_table():
-    stats = pytest.importorskip("scipy.stats")
-    for df in (1, 2, 5, 10, 30, 200):
-        assert _runs.t_quantile(df) == pytest.approx(stats.t.ppf(0.975, df), rel=1e-9)
-    for df in range(1, 31):  # the fallback used without scipy is rounded to 3 decimals
-        assert _runs._T975[df - 1] == pytest.approx(stats.t.ppf(0.975, df), abs=5e-4)
-
-
-def test_mean_interval():
-    values = np.array([[1.0, 2.0], [3.0, 2.0], [5.0, 2.0]])
-    mean, half = _runs.mean_interval(values)
-    np.testing.assert_allclose(mean, [3.0, 2.0])
-    np.testing.assert_allclose(half, [_runs.t_quantile(2) * 2.0 / math.sqrt(3), 0.0])
-    np.testing.assert_array_equal(_runs.mean_interval(values[:1])[1], [0.0, 0.0])
-    assert _runs.describe([1.0, 3.0, 5.0]) == f"3.00 +- {_runs.t_quantile(2) * 2 / math.sqrt(3):.2f} (mean, 95% t-interval over 3 seeds)"
-    assert _runs.describe([2.5]) == "2.50 (1 seed)"
-
-
 def test_curve_is_a_real_plot(tmp_path):
     from matplotlib import image
 

@@ -8,7 +8,10 @@ import pytest
 
 import envs
 from embrl_jax import em, ppo
-from embrl_jax.train import METHODS, Metrics, TrainConfig, make_train
+from embrl_jax.learners import make_learner
+from embrl_jax.learners.base import no_model_error
+from embrl_jax.train import METHODS, Metrics, TrainConfig, make_train, make_trainer
+from envs.landmark_nav import LandmarkNav
 
 TINY = TrainConfig(
     num_outer_steps=2,
@@ -74,7 +77,7 @@ def test_vmapped_seeds_differ_and_reproduce(env, p_embrl):
 
 def test_chunks_continue_the_same_run(env, p_embrl):
     _, (_, whole) = p_embrl
-    train = make_train(env, TINY)
+    train = make_trainer(env, TINY)
     chunk = jax.jit(train.chunk, static_argnums=1)
     state = train.init(jax.random.key(0))
     state, first = chunk(state, 1)
@@ -90,9 +93,20 @@ def test_every_method_runs(env, method):
         jax.random.key(1)
     )
     assert np.all(np.isfinite(np.asarray(metrics.eval_return)))
-    assert np.all(np.isfinite(np.asarray(metrics.model_error)))
+    # ROR's model has no state space, so no one-step error on true states.
+    has_model_error = make_learner(env, dataclasses.replace(TINY, method=method)).model_error is not no_model_error
+    assert np.all(np.isfinite(np.asarray(metrics.model_error)) == has_model_error)
 
 
-def test_or_needs_flat_observations():
-    with pytest.raises(ValueError, match="method 'or' models observations as states"):
-        make_train(envs.make("landmark_nav"), dataclasses.replace(TINY, method="or"))
+class _UnencodedLandmarks(LandmarkNav):
+    """landmark_nav without its fixed-size encoding."""
+
+    encode_observation = None
+
+
+def test_or_regresses_encoded_landmarks_and_needs_an_encoding():
+    env = envs.make("landmark_nav")
+    learner = make_learner(env, dataclasses.replace(TINY, method="or"))
+    assert learner.policy_dim == env.encoded_obs_dim
+    with pytest.raises(ValueError, match="observation regression needs a flat observation .* or a task with encode"):
+        make_train(_UnencodedLandmarks(), dataclasses.replace(TINY, method="or"))

@@ -1,7 +1,7 @@
 """Hand-written state-feedback controllers, one per task, for the "beats random" tests.
 
 Each is ``controller(env) -> policy_fn(key, state, t) -> action`` for
-``embrl_jax.task.rollout(..., state_feedback=True)``; they use the task's
+``embrl_jax.rollout.rollout(..., state_feedback=True)``; they use the task's
 constants (the optimum need not be known: beating random actions by a clear
 margin shows the reward is learnable). Actions may exceed the bounds; the
 rollout clips them.

@@ -14,7 +14,8 @@ from brax.envs.base import State
 from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
 import envs
-from embrl_jax.task import POMDP, check_task, rollout
+from embrl_jax.rollout import rollout
+from embrl_jax.task import POMDP, check_task
 from envs.brax_interop import BraxEnv, from_brax
 
 

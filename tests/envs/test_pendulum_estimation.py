@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from embrl_jax.filters import online
 from embrl_jax.rollout import run_policy
 from tests.envs._controllers import pendulum as pd_controller
 
@@ -12,15 +13,15 @@ from tests.envs._controllers import pendulum as pd_controller
 def test_filtered_pd_balances_and_raw_observation_pd_does_not():
     env = envs.make("pendulum")
     controller = pd_controller(env)
-    act = lambda x: controller(None, x, 0)
+    act = lambda k, x, t: controller(None, x, 0)
     keys = jax.random.split(jax.random.key(0), 32)
 
     @jax.jit
     def returns():
         out = {}
-        for estimator in ("ekf", "none"):
-            ex = jax.vmap(lambda k: run_policy(k, env, act, estimator, env.true_ssm()))(keys)
-            out[estimator] = jnp.sum(ex.rewards, axis=-1)
+        for name, online_filter in (("ekf", online.ekf(env.true_ssm())), ("none", online.observations())):
+            ex = jax.vmap(lambda k: run_policy(k, env, act, online_filter))(keys)
+            out[name] = jnp.sum(ex.rewards, axis=-1)
         return out
 
     r = {name: np.asarray(v) for name, v in returns().items()}

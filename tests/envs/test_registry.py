@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import envs
-from embrl_jax.task import check_task, rollout
+from embrl_jax.rollout import rollout
+from embrl_jax.task import check_task
 
 EXPECTED = ("pendulum", "nonlinear_nav", "diff_drive", "lidar_nav", "two_link_arm", "occluded_cartpole", "landmark_nav")
 

@@ -16,7 +16,8 @@ import scipy.linalg
 
 import envs
 from embrl_jax.ssm import check_ssm
-from embrl_jax.task import POMDP, check_task, rollout
+from embrl_jax.rollout import rollout
+from embrl_jax.task import POMDP, check_task
 from tests.envs import _controllers
 from tests.envs._stats import assert_better, assert_gaussian_moments
 

@@ -1,0 +1,98 @@
+"""What every method provides to the training loop: a ``ModelLearner``.
+
+A method of the paper (P-EMBRL, EK-EMBRL, TSR, OR, ...) differs from another
+only in how it learns a model from the replay buffer, which MDP its policy is
+optimized in, and which online filter that policy runs through on the true
+system. A ``ModelLearner`` holds those as pure functions (the optax /
+blackjax pattern: a NamedTuple of functions, built once), and
+``embrl_jax.train`` runs the same Algorithm 1 for every learner. A learner's
+model state is any pytree of arrays (it is checkpointed with the rest of the
+``TrainState``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from embrl_jax import em, models, ppo
+from embrl_jax.filters import online
+from embrl_jax.ssm import GaussianSSM
+from embrl_jax.task import TaskTrajectory
+
+ModelState = Any  # a pytree of arrays
+RewardFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]  # x (X,), a (A,), x' (X,) -> ()
+
+
+class LearnInfo(NamedTuple):
+    """Diagnostics of one model-learning step (scalars)."""
+
+    elbo: jax.Array  # batch-mean ELBO after the step (0 for methods without one)
+    accept_rate: jax.Array  # accepted / attempted gated updates (1 for ungated methods)
+
+
+class ModelLearner(NamedTuple):
+    """A method's model learning and policy interface, as pure functions (holds callables).
+
+    ``X`` is the size of the policy's input ``policy_dim`` (the state
+    dimension for state-space learners, the observation size for OR).
+    """
+
+    init: Callable[[jax.Array], ModelState]  # key -> model state
+    step: Callable[[jax.Array, ModelState, TaskTrajectory], tuple[ModelState, LearnInfo]]  # one step on (B, ...) data
+    reward: Callable[[ModelState], RewardFn]  # the reward the policy optimizes, in the model's space
+    mdp: Callable[[ModelState], ppo.ModelMDP]  # the MDP PPO trains the policy in
+    online_filter: Callable[[ModelState], online.OnlineFilter]  # what the policy runs through on the true system
+    model_error: Callable[[ModelState, TaskTrajectory], jax.Array]  # one-step error on true states (NaN: n/a)
+    policy_dim: int  # X
+    estimates_state: bool  # whether the filter's summary estimates the true state (estimation error is defined)
+
+
+def info_from_em(info: em.EMInfo) -> LearnInfo:
+    """The loop's diagnostics from an ``EMInfo``."""
+    return LearnInfo(elbo=info.elbo_after, accept_rate=info.accept_rate)
+
+
+def gaussian_mdp(env, known, reward: Callable[[ModelState], RewardFn]) -> Callable[[em.EMState], ppo.ModelMDP]:
+    """The MDP of a learned ``f_phi, Q_phi`` with the known parts ``known`` (Algorithm 1, line 16)."""
+    horizon = int(env.horizon)
+
+    def mdp(state: em.EMState) -> ppo.ModelMDP:
+        ssm = models.dynamics_ssm(state.dynamics, known)
+        return ppo.mdp_from_ssm(ssm, reward(state), horizon, env.action_low, env.action_high)
+
+    return mdp
+
+
+def state_reward(env, learn_reward: bool) -> Callable[[em.EMState], RewardFn]:
+    """The task's reward, or the learned reward model where the learner must learn it."""
+
+    def reward(state: em.EMState) -> RewardFn:
+        return models.reward_fn(state.reward) if learn_reward else env.reward
+
+    return reward
+
+
+def filtered(
+    env, em_config: em.EMConfig, execution: Callable[[GaussianSSM], online.OnlineFilter]
+) -> Callable[[em.EMState], online.OnlineFilter]:
+    """The online filter ``execution`` on the learned model with the E-step's inflated noise ``Q_hat`` (§V-A)."""
+
+    def online_filter(state: em.EMState) -> online.OnlineFilter:
+        noise = em.filter_noise(state.dynamics, em_config, state.step)
+        return execution(models.dynamics_ssm(state.dynamics, env, noise=noise))
+
+    return online_filter
+
+
+def state_model_error(state: em.EMState, data: TaskTrajectory) -> jax.Array:
+    """One-step squared error of the learned mean map on the true states of ``data`` ``(B, ...)``."""
+    return em.one_step_error(state.dynamics, data.states, data.actions)
+
+
+def no_model_error(state: ModelState, data: TaskTrajectory) -> jax.Array:
+    """NaN: the model does not live in the state space."""
+    del state
+    return jnp.asarray(jnp.nan, data.rewards.dtype)

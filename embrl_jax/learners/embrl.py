@@ -1,0 +1,58 @@
+"""EMBRL learners (paper §V): gated EM on the observations, the policy through a filter on the learned model.
+
+P-EMBRL's E-step is a bootstrap particle filter and smoother and its policy
+runs through an online particle filter; EK-EMBRL's are an EKF/RTS smoother and
+an online EKF. Both filter with the decoupled, inflated noise ``Q_hat``
+(§V-A) on the true system and train the policy in ``f_phi, Q_phi``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+
+from embrl_jax import em
+from embrl_jax.filters import online
+from embrl_jax.learners import base
+from embrl_jax.ssm import GaussianSSM
+from embrl_jax.task import TaskTrajectory
+
+
+def learner(
+    env,
+    em_config: em.EMConfig,
+    execution: Callable[[GaussianSSM], online.OnlineFilter],
+) -> base.ModelLearner:
+    """An EMBRL ``ModelLearner``.
+
+    Args:
+      env: the task (its known parts: ``observation_fn``, ``observation_cov``,
+        ``init_mean``, ``init_cov``, ``reward_known``, optionally
+        ``observation_log_prob``).
+      em_config: model-learning settings; its ``estimator`` picks the E-step.
+      execution: ``ssm -> OnlineFilter``, the filter the policy runs through.
+
+    Returns:
+      ``ModelLearner`` over ``em.EMState``.
+    """
+    reward = base.state_reward(env, learn_reward=not env.reward_known)
+
+    def init(key: jax.Array) -> em.EMState:
+        return em.em_init(key, env, em_config)
+
+    def step(key: jax.Array, state: em.EMState, batch: TaskTrajectory):
+        data = em.Batch(batch.observations, batch.actions, batch.rewards)
+        state, info = em.model_learning_step(key, state, data, env, em_config)
+        return state, base.info_from_em(info)
+
+    return base.ModelLearner(
+        init=init,
+        step=step,
+        reward=reward,
+        mdp=base.gaussian_mdp(env, env, reward),
+        online_filter=base.filtered(env, em_config, execution),
+        model_error=base.state_model_error,
+        policy_dim=int(env.state_dim),
+        estimates_state=True,
+    )

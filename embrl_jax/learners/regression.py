@@ -1,0 +1,176 @@
+"""The regression baselines (paper §VII): TSR on true states and OR on observations.
+
+Both fit the same residual network and ``Q_phi`` with the same optimizer and
+number of gradient steps as EMBRL (``em.regression_step``), so a comparison
+isolates how the states the model learns from are obtained. TSR's policy runs
+through an online filter on its learned model; OR treats the observation as
+the state and its policy acts on the raw observation.
+
+Observations that are not flat vectors (landmark_nav's padded list of
+unlabelled detections) are regressed on through the task's fixed-size
+encoding ``env.encode_observation(o) -> (env.encoded_obs_dim,)``
+(``observation_encoding``); OR and ROR use the same one.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from embrl_jax import em
+from embrl_jax.filters import online
+from embrl_jax.learners import base
+from embrl_jax.ssm import GaussianSSM
+from embrl_jax.task import TaskTrajectory, obs_shape
+
+
+def _step(em_config: em.EMConfig, learn_reward: bool, inputs_of: Callable[[TaskTrajectory], jax.Array]):
+    def step(key: jax.Array, state: em.EMState, batch: TaskTrajectory):
+        state, info = em.regression_step(
+            key, state, inputs_of(batch), batch.actions, batch.rewards, em_config, learn_reward
+        )
+        return state, base.info_from_em(info)
+
+    return step
+
+
+def tsr(env, em_config: em.EMConfig, execution: Callable[[GaussianSSM], online.OnlineFilter]) -> base.ModelLearner:
+    """True-state regression: the model learns from the simulator's states (an upper reference).
+
+    Args:
+      env: the task.
+      em_config: optimizer, network and step-count settings.
+      execution: ``ssm -> OnlineFilter``, the filter the policy runs through on
+        the learned model (with the inflated ``Q_hat``, as EMBRL's).
+    """
+    learn_reward = not env.reward_known
+    reward = base.state_reward(env, learn_reward)
+    return base.ModelLearner(
+        init=lambda key: em.em_init(key, env, em_config),
+        step=_step(em_config, learn_reward, lambda batch: batch.states),
+        reward=reward,
+        mdp=base.gaussian_mdp(env, env, reward),
+        online_filter=base.filtered(env, em_config, execution),
+        model_error=base.state_model_error,
+        policy_dim=int(env.state_dim),
+        estimates_state=True,
+    )
+
+
+_ENCODED_MOMENT_SAMPLES = 4096  # Monte Carlo first observations: moments to about 1.5% of a standard deviation
+
+
+def observation_encoding(env) -> tuple[Callable[[jax.Array], jax.Array], int]:
+    """What OR and ROR regress on: ``(encode: one observation -> (F,), F)``.
+
+    Flat ``(obs_dim,)`` observations are used as they are (the identity);
+    other observations through the task's ``encode_observation`` (size
+    ``encoded_obs_dim``).
+
+    Raises:
+      ValueError: when the observations are not flat and the task has no encoding.
+    """
+    if obs_shape(env) == (env.obs_dim,):
+        return (lambda observation: observation), int(env.obs_dim)
+    if getattr(env, "encode_observation", None) is None:
+        raise ValueError(
+            f"observation regression needs a flat observation of shape ({env.obs_dim},) or a task with "
+            f"encode_observation; this task's observations have shape {obs_shape(env)}"
+        )
+    return env.encode_observation, int(env.encoded_obs_dim)
+
+
+def encode_batch(encode: Callable[[jax.Array], jax.Array], observations: jax.Array) -> jax.Array:
+    """``encode`` on every observation of a ``(B, T+1, *obs_shape)`` batch; ``(B, T+1, F)``."""
+    return jax.vmap(jax.vmap(encode))(observations)
+
+
+def encoded_observations(encode: Callable[[jax.Array], jax.Array]) -> online.OnlineFilter:
+    """No filter: the belief is the latest observation's encoding, and the policy sees it ``(F,)``."""
+
+    def init(key, observation):
+        del key
+        return encode(observation)
+
+    def step(key, belief, action, observation):
+        del key, belief, action
+        return encode(observation)
+
+    return online.OnlineFilter(init=init, step=step, summary=lambda belief: belief)
+
+
+def observation_parts(env) -> SimpleNamespace:
+    """The OR model's known parts: its 'state' is the observation, observed through the identity.
+
+    ``init_mean``/``init_cov`` are the first observation's moments under the
+    task's initial distribution (linearized at ``init_mean``). For a task
+    with ``encode_observation`` they are the moments of the encoded first
+    observation, estimated from ``_ENCODED_MOMENT_SAMPLES`` draws of the
+    task's initial state and sensor with a fixed key (an encoding of
+    unlabelled detections has no closed-form moments).
+    """
+    if obs_shape(env) != (env.obs_dim,):
+        return _encoded_parts(env)
+    ssm = env.true_ssm()
+    mean0 = ssm.observation_fn(jnp.asarray(env.init_mean))
+    jac = jax.jacfwd(ssm.observation_fn)(jnp.asarray(env.init_mean))
+    cov0 = jac @ jnp.asarray(env.init_cov) @ jac.T + jnp.asarray(env.observation_cov)
+    return SimpleNamespace(
+        observation_fn=lambda s: s,
+        observation_cov=jnp.eye(mean0.shape[-1]),
+        init_mean=mean0,
+        init_cov=cov0,
+    )
+
+
+def _encoded_parts(env) -> SimpleNamespace:
+    """``observation_parts`` of an encoded observation (Monte Carlo moments)."""
+    encode, dim = observation_encoding(env)
+
+    def first(key):
+        key_init, key_observe = jax.random.split(key)
+        return encode(env.observe(key_observe, env.init(key_init)))
+
+    features = jax.vmap(first)(jax.random.split(jax.random.PRNGKey(0), _ENCODED_MOMENT_SAMPLES))
+    mean0 = jnp.mean(features, axis=0)
+    centered = features - mean0[None]
+    cov0 = centered.T @ centered / (features.shape[0] - 1)
+    return SimpleNamespace(
+        observation_fn=lambda s: s,
+        observation_cov=jnp.eye(dim),
+        init_mean=mean0,
+        init_cov=cov0,
+    )
+
+
+def observation_regression(env, em_config: em.EMConfig) -> base.ModelLearner:
+    """Observation regression (OR): the observation is treated as the state.
+
+    The policy acts on the raw observation (on its encoding, see
+    ``observation_encoding``). Where observations are not the state
+    (``obs_dim != state_dim``) the reward is learned on observations, and no
+    state-space model or estimation error exists.
+
+    Raises:
+      ValueError: when the task's observations are neither flat ``(obs_dim,)``
+        vectors nor encodable.
+    """
+    flat = obs_shape(env) == (env.obs_dim,)
+    encode, dim = observation_encoding(env)
+    inputs_of = (lambda batch: batch.observations) if flat else (lambda batch: encode_batch(encode, batch.observations))
+    is_state = env.obs_dim == env.state_dim
+    learn_reward = (not env.reward_known) or not is_state
+    reward = base.state_reward(env, learn_reward)
+    return base.ModelLearner(
+        init=lambda key: em.em_init(key, env, em_config, state_dim=dim),
+        step=_step(em_config, learn_reward, inputs_of),
+        reward=reward,
+        mdp=base.gaussian_mdp(env, observation_parts(env), reward),
+        online_filter=(lambda state: online.observations()) if flat else (lambda state: encoded_observations(encode)),
+        model_error=base.state_model_error if is_state else base.no_model_error,
+        policy_dim=dim,
+        estimates_state=is_state,
+    )
