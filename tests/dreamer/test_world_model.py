@@ -76,10 +76,10 @@ def test_world_model_loss_falls_and_open_loop_rewards_beat_a_constant():
     losses, predicted, truth = jax.jit(_fit)(jax.random.PRNGKey(0))
     losses = np.asarray(losses)
     assert np.all(np.isfinite(losses))
-    # The loss falls from about 12 to about 2.4 (its floor is the 1.1 nats of the clipped KL terms).
+    # The loss falls from about 9.4 to about 2.2 (its floor is the 1.1 nats of the clipped KL terms).
     assert losses[-20:].mean() < 0.3 * losses[:5].mean(), losses[[0, -1]]
     # Open-loop rewards 10 steps past the context beat the best constant (the
-    # test rewards' own mean) by far: measured about 0.04 against 0.15.
+    # test rewards' own mean) by far: measured 0.02 against 0.15.
     model_mse = float(np.mean((np.asarray(predicted) - np.asarray(truth)) ** 2))
     constant_mse = float(np.var(np.asarray(truth)))
     assert model_mse < 0.5 * constant_mse, (model_mse, constant_mse)
