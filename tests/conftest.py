@@ -42,3 +42,23 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 def x64():
     with jax.enable_x64(True):
         yield
+
+
+# Files that take longest, started first: with ``--dist loadfile`` each file
+# runs on one worker, and a long file that starts last ends the suite last.
+_LONG_FIRST = (
+    "tests/test_learning.py",
+    "tests/test_learning_or.py",
+    "tests/test_em_tasks.py",
+    "tests/test_em_tasks_cartpole.py",
+    "tests/test_em_tasks_diff_drive.py",
+    "tests/test_cli.py",
+    "tests/test_em.py",
+    "tests/test_ror.py",
+    "tests/test_train.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {path: i for i, path in enumerate(_LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable: the rest keep their order

@@ -1,4 +1,4 @@
-"""Algorithm 1 learns: on pendulum (R = I), P-EMBRL balances through its filter and OR does not.
+"""Algorithm 1 learns: on pendulum (R = I), P-EMBRL balances through its filter.
 
 The default ``TrainConfig`` for 4 of its 10 outer steps, one seed, so the
 default suite proves learning in a few minutes; the full 5-seed numbers are in
@@ -23,31 +23,31 @@ from embrl_jax.train import TrainConfig, make_train
 from tests.compiling import optimized_jit
 
 BUDGET = TrainConfig(num_outer_steps=4, eval_episodes=16)
+# P-EMBRL must end above BALANCES and OR below NO_BALANCE (tests/test_learning_or.py,
+# run on another worker), so P-EMBRL beats OR by more than 40 on this budget.
+NO_BALANCE = 10.0
+MARGIN = 40.0
+
+pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def curves():
+def learning_curve(method: str) -> np.ndarray:
+    """Evaluation returns of ``method`` on pendulum over BUDGET's outer steps (seed 0)."""
     env = envs.make("pendulum")
-    out = {"random": float(random_return(env, jax.random.key(123), 64))}
-    for method in ("p-embrl", "or"):
-        config = dataclasses.replace(BUDGET, method=method)
-        _, metrics = optimized_jit(make_train(env, config))(jax.random.key(0))
-        out[method] = np.asarray(metrics.eval_return)
-    return out
+    _, metrics = optimized_jit(make_train(env, dataclasses.replace(BUDGET, method=method)))(jax.random.key(0))
+    return np.asarray(metrics.eval_return)
 
 
-def _late(curve):
+def late(curve) -> float:
     """Mean evaluation return of the last two outer steps (one evaluation is 16 noisy episodes)."""
     return float(np.mean(curve[-2:]))
 
 
-def test_p_embrl_learns_to_balance_through_its_filter(curves):
+def test_p_embrl_learns_to_balance_through_its_filter():
+    random = float(random_return(envs.make("pendulum"), jax.random.key(123), 64))
+    curve = learning_curve("p-embrl")
     # Measured in a 5-outer-step run, whose first 4 steps are this scan: 23.0,
     # 76.9, 80.9, 80.0 (late mean 80.5) against random 12.0. The bar is half
-    # way from random to the true-model filter's PD controller.
-    assert _late(curves["p-embrl"]) > curves["random"] + 0.5 * (89.0 - curves["random"]), curves
-
-
-def test_p_embrl_clearly_beats_observation_regression(curves):
-    # Measured the same way: OR -36.5, -8.0, -17.8, -5.3 (late mean -11.6).
-    assert _late(curves["p-embrl"]) > _late(curves["or"]) + 40.0, curves
+    # way from random to the true-model filter's PD controller (about 50.5),
+    # and at least MARGIN above the level OR must stay under.
+    assert late(curve) > max(random + 0.5 * (89.0 - random), NO_BALANCE + MARGIN), (curve, random)
