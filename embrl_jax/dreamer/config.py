@@ -90,8 +90,10 @@ class DreamerConfig:
       ``replay_context`` latents stored with the data.
     * evaluation uses the policy's mean action (the issue asks for a
       deterministic policy); the official agent samples in evaluation too.
-    * ``trajectories_per_step`` episodes are collected per outer step, one
-      after the other in parallel (``jax.vmap``), not by 16 asynchronous envs.
+    * ``trajectories_per_step`` episodes are collected per outer step, side
+      by side (``jax.vmap``), not by 16 asynchronous environments.
+    * float32 computation (official: bfloat16 activations), the library's
+      default dtype.
 
     Attributes:
       num_outer_steps: outer steps of ``train``.

@@ -142,9 +142,9 @@ def test_lambda_return_matches_a_direct_loop(x64):
             want[b, t] = ret
     np.testing.assert_allclose(got, want, rtol=1e-12)
     # lambda = 1, no flags, discount 1: the plain sum of rewards plus the last value.
-    ones = ops.lambda_return(
-        jnp.zeros((1, 4)), jnp.zeros((1, 4)), jnp.array([[9.0, 1.0, 2.0, 3.0]]), jnp.array([[0.0, 0.0, 0.0, 5.0]]), 1.0, 1.0
-    )
+    flags = jnp.zeros((1, 4))
+    rewards, values = jnp.array([[9.0, 1.0, 2.0, 3.0]]), jnp.array([[0.0, 0.0, 0.0, 5.0]])
+    ones = ops.lambda_return(flags, flags, rewards, values, 1.0, 1.0)
     np.testing.assert_allclose(ones, [[11.0, 10.0, 8.0]])
 
 
