@@ -36,13 +36,30 @@ from embrl_jax.rollout import Execution, explore, run_policy
 from embrl_jax.task import TaskTrajectory
 
 
+EXECUTION_FILTERS = ("default", "pf", "ekf")
+_EKF_METHODS = ("ek-embrl", "ek-embrl-1", "ek-embrl-2")
+_PRIOR_METHODS = ("ek-embrl-1", "ek-embrl-2")
+# Model-learning steps whose first E-step per batch uses the prior model in
+# ek-embrl-k, unless EMConfig.prior_steps says otherwise. Our choice: half of the
+# default run's 50 model-learning steps (10 outer steps of 5), enough for the
+# network to fit the prior's states before its own take over (§V-F: "during the
+# early stages of training").
+PRIOR_STEPS = 25
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Settings of one EMBRL run. Defaults are our choices, sized for a CPU.
 
     Attributes:
       method: a name in ``learners.METHODS``: ``"p-embrl"``, ``"ek-embrl"``,
-        ``"tsr"``, ``"or"``, or ``"true-model"`` (no learning; an upper reference).
+        ``"ek-embrl-1"``/``"ek-embrl-2"`` (EK-EMBRL whose first E-step per
+        batch uses the task's ``prior_ssm(k)`` during the first
+        ``em.prior_steps`` model-learning steps, ``PRIOR_STEPS`` when that is
+        0), ``"po-1"``/``"po-2"`` (no learning: the policy trains in
+        ``prior_ssm(k)``'s MDP and runs through an EKF on it), ``"tsr"``,
+        ``"or"``, ``"ror"``, or ``"true-model"`` (no learning; the task's true
+        model, an upper reference).
       num_outer_steps: outer iterations of Algorithm 1.
       trajectories_per_step: real episodes collected per outer step.
       buffer_capacity: trajectories kept (oldest overwritten).
@@ -52,6 +69,11 @@ class TrainConfig:
         paper's 0.2).
       eval_episodes: deterministic episodes per evaluation.
       execution_particles: particles of the online PF that runs the policy.
+      execution_filter: the online filter a state-space method's policy runs
+        through: ``"default"`` (the method's own: a PF for p-embrl, tsr and
+        true-model, an EKF for the EK-EMBRL and PO methods), ``"pf"`` or
+        ``"ekf"`` (the paper runs TSR through an EKF on the cart-pole, Fig.
+        1f). Methods that act on observations (or, ror) take only ``"default"``.
       em: model-learning settings (its ``estimator`` is set from ``method``).
       ppo: PPO settings per outer step (warm-started each time).
     """
@@ -65,6 +87,7 @@ class TrainConfig:
     exploration_cov: float = 0.2
     eval_episodes: int = 8
     execution_particles: int = 256
+    execution_filter: str = "default"
     # EM defaults, except:
     # - a gate tolerance of 1 nat per trajectory: Adam's steps oscillate by
     #   about that much near a fit, and a strict gate would reject them and
@@ -99,15 +122,26 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.batch_size ({self.batch_size}) must not exceed buffer_capacity ({self.buffer_capacity})"
             )
+        if self.execution_filter not in EXECUTION_FILTERS:
+            raise ValueError(
+                f"TrainConfig.execution_filter must be one of {EXECUTION_FILTERS}, got {self.execution_filter!r}"
+            )
         if not isinstance(self.em, em.EMConfig):
             raise ValueError(f"TrainConfig.em must be an EMConfig, got {type(self.em).__name__}")
         if not isinstance(self.ppo, ppo.PPOConfig):
             raise ValueError(f"TrainConfig.ppo must be a PPOConfig, got {type(self.ppo).__name__}")
 
+        if self.em.prior_steps > 0 and self.method not in _PRIOR_METHODS:
+            raise ValueError(
+                f"EMConfig.prior_steps > 0 needs a method with a prior model {_PRIOR_METHODS}, got {self.method!r}"
+            )
+
     @property
     def em_config(self) -> em.EMConfig:
-        """The model-learning settings with the estimator the method implies."""
-        return dataclasses.replace(self.em, estimator="ekf" if self.method == "ek-embrl" else "pf")
+        """The model-learning settings the method implies: its estimator, and its prior steps."""
+        estimator = "ekf" if self.method in _EKF_METHODS else "pf"
+        prior_steps = self.em.prior_steps or (PRIOR_STEPS if self.method in _PRIOR_METHODS else 0)
+        return dataclasses.replace(self.em, estimator=estimator, prior_steps=prior_steps)
 
 
 class TrainState(NamedTuple):

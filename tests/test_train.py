@@ -9,8 +9,7 @@ import pytest
 import envs
 from embrl_jax import em, ppo
 from embrl_jax.learners import make_learner
-from embrl_jax.learners.base import no_model_error
-from embrl_jax.train import METHODS, Metrics, TrainConfig, make_train, make_trainer
+from embrl_jax.train import Metrics, TrainConfig, make_train, make_trainer
 from envs.landmark_nav import LandmarkNav
 
 TINY = TrainConfig(
@@ -85,17 +84,6 @@ def test_chunks_continue_the_same_run(env, p_embrl):
     np.testing.assert_allclose(
         np.concatenate([first.eval_return, second.eval_return]), whole.eval_return, rtol=1e-5, atol=1e-5
     )
-
-
-@pytest.mark.parametrize("method", [m for m in METHODS if m != "p-embrl"])
-def test_every_method_runs(env, method):
-    _, metrics = jax.jit(make_train(env, dataclasses.replace(TINY, method=method, num_outer_steps=1)))(
-        jax.random.key(1)
-    )
-    assert np.all(np.isfinite(np.asarray(metrics.eval_return)))
-    # ROR's model has no state space, so no one-step error on true states.
-    has_model_error = make_learner(env, dataclasses.replace(TINY, method=method)).model_error is not no_model_error
-    assert np.all(np.isfinite(np.asarray(metrics.model_error)) == has_model_error)
 
 
 class _UnencodedLandmarks(LandmarkNav):

@@ -11,23 +11,69 @@ from __future__ import annotations
 from typing import Callable
 
 from embrl_jax.filters import online
-from embrl_jax.learners import embrl, regression, ror, true_model
+from embrl_jax.learners import embrl, fixed_model, regression, ror
 from embrl_jax.learners.base import LearnInfo, ModelLearner
 
 
-def _particle(env, config) -> Callable:
-    """The execution particle filter (``config.execution_particles``, the task's observation density)."""
+def _execution(env, config, default: str) -> Callable:
+    """``ssm -> OnlineFilter``: ``config.execution_filter``, or the method's ``default`` (``"pf"``/``"ekf"``)."""
+    kind = default if config.execution_filter == "default" else config.execution_filter
+    if kind == "ekf":
+        return online.ekf
     log_prob = getattr(env, "observation_log_prob", None)
     return lambda ssm: online.particle(ssm, config.execution_particles, observation_log_prob=log_prob)
 
 
+def _on_observations(config) -> None:
+    """Methods whose policy acts on observations have no state filter to choose."""
+    if config.execution_filter != "default":
+        raise ValueError(
+            f"TrainConfig.execution_filter={config.execution_filter!r}: method {config.method!r} acts on "
+            "observations and runs through no state filter; leave it 'default'"
+        )
+
+
+def _prior(env, config, index: int):
+    """The task's misspecified prior model ``prior_ssm(index)`` (paper §V-F, Fig. 1f)."""
+    if not hasattr(env, "prior_ssm"):
+        raise ValueError(f"method {config.method!r} needs a task with prior models (prior_ssm), e.g. occluded_cartpole")
+    return env.prior_ssm(index)
+
+
+def _embrl(default: str, prior: int | None = None) -> Callable:
+    def build(env, config) -> ModelLearner:
+        prior_ssm = None if prior is None else _prior(env, config, prior)
+        return embrl.learner(env, config.em_config, _execution(env, config, default), prior_ssm=prior_ssm)
+
+    return build
+
+
+def _po(index: int) -> Callable:
+    def build(env, config) -> ModelLearner:
+        return fixed_model.learner(env, _prior(env, config, index), _execution(env, config, "ekf"))
+
+    return build
+
+
+def _observation_method(build: Callable) -> Callable:
+    def checked(env, config) -> ModelLearner:
+        _on_observations(config)
+        return build(env, config.em_config)
+
+    return checked
+
+
 LEARNERS: dict[str, Callable] = {
-    "p-embrl": lambda env, config: embrl.learner(env, config.em_config, _particle(env, config)),
-    "ek-embrl": lambda env, config: embrl.learner(env, config.em_config, online.ekf),
-    "tsr": lambda env, config: regression.tsr(env, config.em_config, _particle(env, config)),
-    "or": lambda env, config: regression.observation_regression(env, config.em_config),
-    "ror": lambda env, config: ror.learner(env, config.em_config),
-    "true-model": lambda env, config: true_model.learner(env, _particle(env, config)),
+    "p-embrl": _embrl("pf"),
+    "ek-embrl": _embrl("ekf"),
+    "ek-embrl-1": _embrl("ekf", prior=1),
+    "ek-embrl-2": _embrl("ekf", prior=2),
+    "po-1": _po(1),
+    "po-2": _po(2),
+    "tsr": lambda env, config: regression.tsr(env, config.em_config, _execution(env, config, "pf")),
+    "or": _observation_method(regression.observation_regression),
+    "ror": _observation_method(ror.learner),
+    "true-model": lambda env, config: fixed_model.learner(env, env.true_ssm(), _execution(env, config, "pf")),
 }
 """Method name -> ``(env, config: TrainConfig) -> ModelLearner``."""
 

@@ -23,6 +23,7 @@ def learner(
     env,
     em_config: em.EMConfig,
     execution: Callable[[GaussianSSM], online.OnlineFilter],
+    prior_ssm: GaussianSSM | None = None,
 ) -> base.ModelLearner:
     """An EMBRL ``ModelLearner``.
 
@@ -32,6 +33,9 @@ def learner(
         ``observation_log_prob``).
       em_config: model-learning settings; its ``estimator`` picks the E-step.
       execution: ``ssm -> OnlineFilter``, the filter the policy runs through.
+      prior_ssm: a prior model (§V-F): its transition function replaces the
+        learned one in the first E-step of each batch during the first
+        ``em_config.prior_steps`` model-learning steps (EK-EMBRL-1/2).
 
     Returns:
       ``ModelLearner`` over ``em.EMState``.
@@ -43,7 +47,7 @@ def learner(
 
     def step(key: jax.Array, state: em.EMState, batch: TaskTrajectory):
         data = em.Batch(batch.observations, batch.actions, batch.rewards)
-        state, info = em.model_learning_step(key, state, data, env, em_config)
+        state, info = em.model_learning_step(key, state, data, env, em_config, prior_ssm=prior_ssm)
         return state, base.info_from_em(info)
 
     return base.ModelLearner(

@@ -1,0 +1,137 @@
+"""The method table: every method runs in the loop and does what it must; prior and PO methods use the prior."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from embrl_jax import em, linalg
+from embrl_jax.filters.kalman import ekf_init, ekf_step
+from embrl_jax.learners import LEARNERS, METHODS, make_learner
+from embrl_jax.train import TrainConfig, make_trainer
+from tests.em_learning import dataset
+from tests.test_train import TINY
+
+PAPER_METHODS = ("p-embrl", "ek-embrl", "ek-embrl-1", "ek-embrl-2", "po-1", "po-2", "tsr", "or", "ror")
+PRIOR = ("ek-embrl-1", "ek-embrl-2", "po-1", "po-2")  # need a task with prior models
+FIXED = ("po-1", "po-2", "true-model")  # never learn
+
+
+def test_table_has_the_papers_methods():
+    assert set(PAPER_METHODS) <= set(METHODS) == set(LEARNERS)
+
+
+def _env(method):
+    return envs.make("occluded_cartpole", horizon=10) if method in PRIOR else envs.make("pendulum", horizon=10)
+
+
+def _changed(a, b) -> bool:
+    return any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+# p-embrl's loop is exercised by tests/test_train.py; the other paper methods'
+# runs are part of the full suite only (one compilation each).
+@pytest.mark.parametrize(
+    "method",
+    [m if m in ("ek-embrl", "tsr", "or") else pytest.param(m, marks=pytest.mark.slow) for m in METHODS if m != "p-embrl"],
+)
+def test_every_method_runs_and_does_its_part(method):
+    env = _env(method)
+    config = dataclasses.replace(TINY, method=method, num_outer_steps=1)
+    trainer = make_trainer(env, config)
+    learner = make_learner(env, config)
+    start = trainer.init(jax.random.key(1))
+    state, metrics = jax.jit(lambda s: trainer.chunk(s, 1))(start)
+    assert np.all(np.isfinite(np.asarray(metrics.eval_return)))
+    assert int(metrics.env_steps[0]) == config.trajectories_per_step * env.horizon
+    assert int(state.buffer.size) == config.trajectories_per_step
+    assert _changed(start.policy.params, state.policy.params)  # PPO trained the policy in the model
+    # A learning method changes its model; a fixed one (true model, PO) must not.
+    assert _changed(start.model, state.model) == (method not in FIXED)
+    # Estimation error exists exactly where the filter summarizes a state.
+    assert bool(np.isfinite(metrics.estimation_error[0])) == learner.estimates_state
+    assert 0.0 <= float(metrics.accept_rate[0]) <= 1.0
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    env = envs.make("occluded_cartpole", horizon=10)
+    return env, dataset(env, 2, 0)
+
+
+def test_ek_embrl_k_first_e_step_uses_the_prior(cartpole):
+    env, data = cartpole
+    config = dataclasses.replace(TINY, method="ek-embrl-1")
+    assert config.em_config.estimator == "ekf" and config.em_config.prior_steps > 0
+    learner = make_learner(env, config)
+    state = learner.init(jax.random.key(0))
+    batch = em.Batch(data.observations, data.actions, data.rewards)
+
+    @jax.jit
+    def steps(key):
+        via_learner, _ = learner.step(key, state, data)
+        with_prior, _ = em.model_learning_step(key, state, batch, env, config.em_config, prior_ssm=env.prior_ssm(1))
+        without = dataclasses.replace(config.em_config, prior_steps=0)
+        no_prior, _ = em.model_learning_step(key, state, batch, env, without)
+        return via_learner.dynamics, with_prior.dynamics, no_prior.dynamics
+
+    via_learner, with_prior, no_prior = steps(jax.random.key(3))
+    for a, b in zip(jax.tree.leaves(via_learner), jax.tree.leaves(with_prior)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert _changed(via_learner, no_prior)
+
+
+def test_po_trains_in_and_filters_with_the_prior_model(cartpole):
+    env, data = cartpole
+    for index in (1, 2):
+        learner = make_learner(env, dataclasses.replace(TINY, method=f"po-{index}"))
+        prior = env.prior_ssm(index)
+        state = learner.init(jax.random.key(0))
+        assert jax.tree.leaves(state) == []  # nothing learned
+        s, a, key = data.states[0, 3], data.actions[0, 3], jax.random.key(7)
+        noise = linalg.mv(linalg.cholesky(prior.transition_cov), jax.random.normal(key, s.shape, s.dtype))
+        np.testing.assert_allclose(learner.mdp(state).step_fn(key, s, a), prior.transition_fn(s, a) + noise, rtol=1e-5, atol=1e-6)
+        online = learner.online_filter(state)
+        belief = online.step(None, online.init(None, data.observations[0, 0]), a, data.observations[0, 1])
+        want = ekf_step(prior, ekf_init(prior, data.observations[0, 0]), a, data.observations[0, 1])
+        np.testing.assert_allclose(online.summary(belief), want.mean, rtol=1e-5, atol=1e-6)
+
+
+def test_tsr_runs_through_the_chosen_filter(cartpole):
+    env, data = cartpole
+    learner = make_learner(env, dataclasses.replace(TINY, method="tsr", execution_filter="ekf"))
+    state = learner.init(jax.random.key(0))
+    belief = learner.online_filter(state).init(None, data.observations[0, 0])
+    assert hasattr(belief, "cov") and not hasattr(belief, "particles")
+    particles = make_learner(env, dataclasses.replace(TINY, method="tsr")).online_filter(state).init(
+        jax.random.key(0), data.observations[0, 0]
+    )
+    assert particles.particles.shape == (TINY.execution_particles, env.state_dim)
+
+
+@pytest.mark.parametrize(
+    "env_name, changes, message",
+    [
+        ("pendulum", {"method": "or", "execution_filter": "ekf"}, "method 'or' acts on observations"),
+        ("pendulum", {"method": "po-1"}, r"method 'po-1' needs a task with prior models"),
+        ("pendulum", {"method": "ek-embrl-2"}, r"method 'ek-embrl-2' needs a task with prior models"),
+        ("lidar_nav", {"method": "true-model"}, "needs a task whose reward is known"),
+    ],
+)
+def test_method_errors_name_the_problem(env_name, changes, message):
+    with pytest.raises(ValueError, match=message):
+        make_trainer(envs.make(env_name), dataclasses.replace(TINY, **changes))
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"execution_filter": "kalman"}, "TrainConfig.execution_filter must be one of"),
+        ({"method": "ek-embrl", "em": em.EMConfig(prior_steps=3)}, r"EMConfig.prior_steps > 0 needs a method with a prior"),
+    ],
+)
+def test_config_errors(changes, message):
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**changes)
