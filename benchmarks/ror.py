@@ -1,0 +1,73 @@
+"""Time per ROR model-learning step beside OR's, on occluded_cartpole (B = 16, T = 100).
+
+    python -m benchmarks.ror [--repeats 5] [--tasks occluded_cartpole,pendulum]
+
+One model-learning step is ``em_iterations * m_steps`` (3 x 20, the
+defaults) optimizer steps for both: OR's on its feed-forward one-step MSE,
+ROR's on the LSTM's, backpropagated through whole episodes; with the
+``TrainConfig`` defaults (hidden (64, 64): ROR's LSTM has 64 units), plus the
+reward fit where the task's reward must be learned (both do it on
+occluded_cartpole, ``obs_dim != state_dim``). Compile time is reported
+separately; run time is the median of interleaved repeats of the jitted step;
+the ratio is ROR's time over OR's in the same run.
+
+Measured (2 shared x86_64 CPU cores, jax 0.10.2 on cpu, 5 repeats)::
+
+    | task              | method | compile (s) | step (s) | ROR / OR |
+    | occluded_cartpole | or     | 2.9         | 0.218    | 1        |
+    | occluded_cartpole | ror    | 10.0        | 1.522    | 7.0      |
+
+The LSTM's 100 sequential steps (forward and backward) are what cost the 7x;
+a model step is a small part of an outer step either way (PPO dominates).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import jax
+
+import envs
+from benchmarks.timing import compile_seconds, interleaved_medians, machine
+from embrl_jax.learners import make_learner
+from embrl_jax.rollout import random_rollouts
+from embrl_jax.train import TrainConfig
+
+
+def time_steps(task: str, repeats: int, batch_size: int = 16, horizon: int = 100) -> dict:
+    """``{method: (compile s, step s)}`` for OR and ROR on ``task``."""
+    env = envs.make(task, horizon=horizon)
+    batch = jax.jit(lambda k: random_rollouts(env, k, batch_size))(jax.random.key(0))
+    key = jax.random.key(2)
+    compiled, compile_s = {}, {}
+    for method in ("or", "ror"):
+        learner = make_learner(env, TrainConfig(method=method))
+        state = learner.init(jax.random.key(1))
+        compile_s[method], fn = compile_seconds(jax.jit(learner.step), key, state, batch)
+        compiled[method] = (fn, state)
+    runs = interleaved_medians(
+        {m: (lambda fn=fn, s=s: fn(key, s, batch)) for m, (fn, s) in compiled.items()}, repeats
+    )
+    return {m: (compile_s[m], runs[m]) for m in compiled}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--tasks", default="occluded_cartpole")
+    args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error("--repeats must be >= 1")
+    print(f"machine: {machine()}; B = 16, T = 100, 60 optimizer steps per model step, median of {args.repeats}\n")
+    print("| task | method | compile (s) | step (s) | ROR / OR |")
+    print("|---|---|---|---|---|")
+    for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
+        rows = time_steps(task, args.repeats)
+        ratio = rows["ror"][1] / rows["or"][1]
+        for method, (compile_s, run) in rows.items():
+            ratio_text = f"{ratio:.1f}" if method == "ror" else "1"
+            print(f"| {task} | {method} | {compile_s:.1f} | {run:.3f} | {ratio_text} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
