@@ -17,8 +17,9 @@ Measured (2 shared x86_64 CPU cores, jax 0.10.2 on cpu, 5 repeats)::
     | occluded_cartpole | or     | 2.9         | 0.218    | 1        |
     | occluded_cartpole | ror    | 10.0        | 1.522    | 7.0      |
 
-The LSTM's 100 sequential steps (forward and backward) are what cost the 7x;
-a model step is a small part of an outer step either way (PPO dominates).
+The LSTM's 100 sequential steps, forward and backward, cost the 7x. A ROR
+step is still well below one P-EMBRL model-learning step on pendulum (about
+7 to 10 s on this machine, README).
 """
 
 from __future__ import annotations
