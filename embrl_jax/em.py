@@ -161,7 +161,10 @@ class EMConfig:
         d = 1), while "markov" keeps the smoother (32/32 at every d): a wrong
         model makes the filter resample hard, its ancestor-traced paths
         collapse onto few early states, and their fitted entropy falls far
-        below the smoother's. "marginal" picks the filter at every d.
+        below the smoother's. "marginal" picks the filter at every d. With
+        the filters on Q + 0.01 I (an inflated Q_hat) the same: EKF smoothed
+        32/32 up to d = 0.1, 29/32 at 0.3, 2/32 at 1; "markov" 31-32/32 at
+        every d; "marginal" 0-2/32.
       prior_steps: during the first K model-learning steps the first E-step
         of each batch uses the prior transition model (§V-F).
       reward_steps: Adam steps on the reward model per model-learning step
@@ -511,7 +514,7 @@ def gated_update(
     phi)`` (nats per trajectory); with ``reference = F(q_old, phi) - H(q)``
     it is ``Q(q, phi') + H(q) - F(q_old, phi) = F(q, phi') - F(q_old, phi)``,
     the gate of the first M-step after an E-step. Accepted iff ``gain >= -eps``
-    (or the gate is off).
+    (or the gate is off) and the candidate's loss is finite.
 
     Args:
       state: ``MStepState``.
@@ -535,7 +538,8 @@ def gated_update(
     improvement = (loss - new_loss) * (horizon + 1)  # Q(q, phi') - Q(q, phi)
     if reference is not None:
         improvement = jnp.where(use_reference, -new_loss * (horizon + 1) - reference, improvement)
-    accept = jnp.logical_or(~gate_on, improvement >= -config.gate_tolerance)
+    # A non-finite loss at the candidate is rejected even when the gate is off.
+    accept = jnp.isfinite(new_loss) & (~gate_on | (improvement >= -config.gate_tolerance))
     pick = lambda new, old: jax.tree_util.tree_map(lambda x, y: jnp.where(accept, x, y), new, old)
     # Not in the paper: a rejected update halves the step for the next attempt
     # (accepted ones grow it back), so a batch retried later does not repeat

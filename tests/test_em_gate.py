@@ -160,3 +160,15 @@ def test_gate_steps_turns_gating_off_after_k_steps():
     assert np.all(np.asarray(late.accept_rate) == 1.0)
     # Ungated, the same too-large steps lower Q.
     assert np.any(np.asarray(late.elbo_after - late.elbo_before) < -1.0)
+
+
+def test_a_non_finite_candidate_is_rejected_even_ungated():
+    dynamics = em.em_init(jax.random.key(6), ENV, _BIG_STEP).dynamics
+    optimizer = em._dynamics_optimizer(_BIG_STEP)
+    start = dynamics.chol_raw[0, 0]
+    # Finite at the current parameters, NaN anywhere else.
+    loss_fn = lambda d: jnp.sum(d.chol_raw**2) + jnp.where(d.chol_raw[0, 0] == start, 0.0, jnp.nan)
+    m0 = em.MStepState(dynamics, optimizer.init(dynamics), jnp.ones(()), jnp.asarray(True), jnp.zeros(()))
+    new, info = jax.jit(lambda m: em.gated_update(m, loss_fn, optimizer, _BIG_STEP, jnp.asarray(False), HORIZON))(m0)
+    assert not bool(info.accepted) and not bool(new.running)
+    np.testing.assert_array_equal(new.dynamics.chol_raw, dynamics.chol_raw)

@@ -32,12 +32,16 @@ def dataset(env, num):
     return jax.jit(jax.vmap(lambda k: rollout(k, env, _random_policy)))(jax.random.split(jax.random.key(0), num))
 
 
-def smoothed_choices(env, data, drift, config):
-    """``(B,)`` bool: the E-step picked the smoothed posterior, with the true model plus a constant drift."""
+def smoothed_choices(env, data, drift, config, filter_offset=0.0):
+    """``(B,)`` bool: the E-step picked the smoothed posterior, with the true model plus a constant drift.
+
+    The filter runs with ``Q + filter_offset I`` (as the E-step's ``Q_hat``), the ELBO uses ``Q``.
+    """
     true = env.true_ssm()
-    ssm = true._replace(transition_fn=lambda s, a: true.transition_fn(s, a) + drift)
+    model = true._replace(transition_fn=lambda s, a: true.transition_fn(s, a) + drift)
+    noise = model.transition_cov + filter_offset * jnp.eye(model.transition_cov.shape[-1])
     keys = jax.random.split(jax.random.key(7), data.actions.shape[0])
-    run = lambda k, o, a: em.e_step(k, ssm, ssm, o, a, config, jnp.asarray(True))
+    run = lambda k, o, a: em.e_step(k, model._replace(transition_cov=noise), model, o, a, config, jnp.asarray(True))
     return jax.vmap(run)(keys, data.observations, data.actions).used_smoothed
 
 
@@ -55,14 +59,15 @@ def test_markov_entropy_agrees_with_the_ekf_on_pendulum_with_the_true_model():
     assert np.sum(marginal) <= 1, "the paper's plug-in picks the filter (as measured)"
 
 
-def main(num=32, drifts=(0.0, 0.01, 0.03, 0.1, 0.3, 1.0)):
+def main(num=32, drifts=(0.0, 0.01, 0.03, 0.1, 0.3, 1.0), filter_offsets=(0.0, 0.01)):
     env = envs.make("pendulum")
     data = dataset(env, num)
-    for drift in drifts:
-        picked = {k: np.asarray(_choices(env, data, jnp.float32(drift), c)) for k, c in CONFIGS.items()}
-        agree = {k: int(np.sum(picked[k] == picked["ekf"])) for k in ("markov", "marginal")}
-        counts = ", ".join(f"{k} {int(v.sum())}/{num}" for k, v in picked.items())
-        print(f"drift {drift}: smoothed picked by {counts}; agree with ekf: {agree}", flush=True)
+    for offset in filter_offsets:
+        for drift in drifts:
+            picked = {k: np.asarray(_choices(env, data, jnp.float32(drift), c, offset)) for k, c in CONFIGS.items()}
+            agree = {k: int(np.sum(picked[k] == picked["ekf"])) for k in ("markov", "marginal")}
+            counts = ", ".join(f"{k} {int(v.sum())}/{num}" for k, v in picked.items())
+            print(f"filter offset {offset}, drift {drift}: smoothed picked by {counts}; agree with ekf: {agree}", flush=True)
 
 
 if __name__ == "__main__":
