@@ -31,12 +31,13 @@ import jax.numpy as jnp
 
 from embrl_jax import buffer as replay
 from embrl_jax import em, ppo
-from embrl_jax.learners import METHODS, make_learner
+from embrl_jax.learners import METHODS, ModelLearner, make_learner
 from embrl_jax.rollout import Execution, explore, run_policy
 from embrl_jax.task import TaskTrajectory
 
 
 EXECUTION_FILTERS = ("default", "pf", "ekf")
+POLICY_UPDATES = ("outer_step", "model_step")
 _EKF_METHODS = ("ek-embrl", "ek-embrl-1", "ek-embrl-2")
 _PRIOR_METHODS = ("ek-embrl-1", "ek-embrl-2")
 # Model-learning steps whose first E-step per batch uses the prior model in
@@ -74,6 +75,13 @@ class TrainConfig:
         true-model, an EKF for the EK-EMBRL and PO methods), ``"pf"`` or
         ``"ekf"`` (the paper runs TSR through an EKF on the cart-pole, Fig.
         1f). Methods that act on observations (or, ror) take only ``"default"``.
+      policy_updates: where PPO runs: ``"outer_step"`` (one ``ppo_train``
+        call of ``ppo.num_updates`` updates after all model-learning steps of
+        an outer step) or ``"model_step"`` (the paper's Algorithm 1, line 16:
+        after every model-learning step, ``ppo.num_updates / model_steps``
+        updates each, so the total is the same). ``"outer_step"`` is the
+        default the README's results were measured with; the two have not
+        been compared yet (see the issue notes).
       em: model-learning settings (its ``estimator`` is set from ``method``).
       ppo: PPO settings per outer step (warm-started each time).
     """
@@ -88,6 +96,7 @@ class TrainConfig:
     eval_episodes: int = 8
     execution_particles: int = 256
     execution_filter: str = "default"
+    policy_updates: str = "outer_step"
     # EM defaults, except:
     # - a gate tolerance of 1 nat per trajectory: Adam's steps oscillate by
     #   about that much near a fit, and a strict gate would reject them and
@@ -125,6 +134,13 @@ class TrainConfig:
         if self.execution_filter not in EXECUTION_FILTERS:
             raise ValueError(
                 f"TrainConfig.execution_filter must be one of {EXECUTION_FILTERS}, got {self.execution_filter!r}"
+            )
+        if self.policy_updates not in POLICY_UPDATES:
+            raise ValueError(f"TrainConfig.policy_updates must be one of {POLICY_UPDATES}, got {self.policy_updates!r}")
+        if self.policy_updates == "model_step" and self.ppo.num_updates % self.model_steps:
+            raise ValueError(
+                f"TrainConfig.policy_updates='model_step' splits ppo.num_updates ({self.ppo.num_updates}) over "
+                f"model_steps ({self.model_steps}): it must divide evenly"
             )
         if not isinstance(self.em, em.EMConfig):
             raise ValueError(f"TrainConfig.em must be an EMConfig, got {type(self.em).__name__}")
@@ -175,6 +191,52 @@ class Trainer(NamedTuple):
     evaluate: Callable[[jax.Array, TrainState, int], tuple[jax.Array, jax.Array]]  # key, state, episodes
 
 
+def _episodes(key, env, learner: ModelLearner, state: TrainState, num: int, exploration_cov: float | None) -> Execution:
+    """``num`` episodes on the true system through the learner's filter (exploring when a covariance is given)."""
+    act = lambda x: ppo.policy_action(state.policy, x)
+    policy_fn = (lambda k, x, t: act(x)) if exploration_cov is None else explore(act, exploration_cov)
+    online_filter = learner.online_filter(state.model)
+    return jax.vmap(lambda k: run_policy(k, env, policy_fn, online_filter))(jax.random.split(key, num))
+
+
+def _estimation_error(learner: ModelLearner, evals: Execution) -> jax.Array:
+    """Mean squared error of the filter's summary against the true state (NaN where it is no state estimate)."""
+    if not learner.estimates_state:
+        return jnp.asarray(jnp.nan, evals.rewards.dtype)
+    return jnp.mean((evals.beliefs - evals.states) ** 2)
+
+
+def _learn_and_optimize(key_model, key_ppo, learner: ModelLearner, config: TrainConfig, state: TrainState, buf):
+    """``model_steps`` model-learning steps on buffer batches and PPO in the learned model, as ``policy_updates`` says.
+
+    Returns:
+      ``(model state, policy state, LearnInfo (model_steps,), the last PPO call's PPOInfo)``.
+    """
+
+    def model_step(model_state, key):
+        """One model-learning step on a batch from the buffer."""
+        batch = replay.buffer_sample(key, buf, config.batch_size)
+        return learner.step(jax.random.fold_in(key, 1), model_state, batch)
+
+    model_keys = jax.random.split(key_model, config.model_steps)
+    if config.policy_updates == "outer_step":
+        model_state, infos = jax.lax.scan(model_step, state.model, model_keys)
+        policy_state, ppo_info = ppo.ppo_train(key_ppo, state.policy, learner.mdp(model_state), config.ppo)
+        return model_state, policy_state, infos, ppo_info
+    per_step = dataclasses.replace(config.ppo, num_updates=config.ppo.num_updates // config.model_steps)
+
+    def _step(carry, keys):
+        """Algorithm 1's inner loop: a model-learning step, then PPO in the model it produced."""
+        model_state, policy_state = carry
+        model_state, info = model_step(model_state, keys[0])
+        policy_state, ppo_info = ppo.ppo_train(keys[1], policy_state, learner.mdp(model_state), per_step)
+        return (model_state, policy_state), (info, ppo_info)
+
+    keys = (model_keys, jax.random.split(key_ppo, config.model_steps))
+    (model_state, policy_state), (infos, ppo_infos) = jax.lax.scan(_step, (state.model, state.policy), keys)
+    return model_state, policy_state, infos, jax.tree.map(lambda x: x[-1], ppo_infos)
+
+
 def make_trainer(env, config: TrainConfig) -> Trainer:
     """Builds Algorithm 1 for a task: the method's learner is looked up once, in ``learners.LEARNERS``.
 
@@ -195,11 +257,7 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
     horizon = int(env.horizon)
 
     def episodes(key, state: TrainState, num: int, exploration_cov: float | None) -> Execution:
-        """``num`` episodes on the true system through the learner's filter (exploring when a covariance is given)."""
-        act = lambda x: ppo.policy_action(state.policy, x)
-        policy_fn = (lambda k, x, t: act(x)) if exploration_cov is None else explore(act, exploration_cov)
-        online_filter = learner.online_filter(state.model)
-        return jax.vmap(lambda k: run_policy(k, env, policy_fn, online_filter))(jax.random.split(key, num))
+        return _episodes(key, env, learner, state, num, exploration_cov)
 
     def init(key: jax.Array) -> TrainState:
         key_model, key_policy, key_state = jax.random.split(key, 3)
@@ -211,32 +269,20 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
         buf = replay.buffer_init(example, config.buffer_capacity)
         return TrainState(model_state, policy_state, buf, key_state, jnp.zeros((), jnp.int32))
 
-    def estimation_error(evals: Execution) -> jax.Array:
-        if not learner.estimates_state:
-            return jnp.asarray(jnp.nan, evals.rewards.dtype)
-        return jnp.mean((evals.beliefs - evals.states) ** 2)
-
     def outer_step(state: TrainState, _) -> tuple[TrainState, Metrics]:
         """Collect, learn the model, optimize the policy in it, evaluate."""
         key, key_collect, key_model, key_ppo, key_eval = jax.random.split(state.key, 5)
         data = episodes(key_collect, state, config.trajectories_per_step, config.exploration_cov).trajectory()
         buf = replay.buffer_add(state.buffer, data)
 
-        def _model(model_state, k):
-            """One model-learning step on a batch from the buffer."""
-            batch = replay.buffer_sample(k, buf, config.batch_size)
-            return learner.step(jax.random.fold_in(k, 1), model_state, batch)
-
-        model_state, infos = jax.lax.scan(_model, state.model, jax.random.split(key_model, config.model_steps))
-        policy_state, ppo_info = ppo.ppo_train(key_ppo, state.policy, learner.mdp(model_state), config.ppo)
-
+        model_state, policy_state, infos, ppo_info = _learn_and_optimize(key_model, key_ppo, learner, config, state, buf)
         new_state = TrainState(model_state, policy_state, buf, key, state.outer_step + 1)
         evals = episodes(key_eval, new_state, config.eval_episodes, None)
         metrics = Metrics(
             env_steps=(new_state.outer_step * config.trajectories_per_step * horizon).astype(jnp.int32),
             eval_return=jnp.mean(jnp.sum(evals.rewards, axis=-1)),
             model_error=learner.model_error(model_state, data),
-            estimation_error=estimation_error(evals),
+            estimation_error=_estimation_error(learner, evals),
             elbo=infos.elbo[-1],
             accept_rate=jnp.mean(infos.accept_rate),
             ppo_return=jnp.nanmean(ppo_info.episode_return[-5:]),
@@ -258,7 +304,7 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
           true state (NaN where the policy's input is not a state estimate).
         """
         evals = episodes(key, state, num_episodes, None)
-        return jnp.sum(evals.rewards, axis=-1), estimation_error(evals)
+        return jnp.sum(evals.rewards, axis=-1), _estimation_error(learner, evals)
 
     return Trainer(init=init, chunk=chunk, train=train, evaluate=evaluate)
 

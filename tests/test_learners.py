@@ -135,3 +135,28 @@ def test_method_errors_name_the_problem(env_name, changes, message):
 def test_config_errors(changes, message):
     with pytest.raises(ValueError, match=message):
         TrainConfig(**changes)
+
+
+def test_ppo_after_every_model_step_splits_the_updates(monkeypatch):
+    """Algorithm 1's placement: model_steps PPO calls of num_updates / model_steps updates each, same total."""
+    from embrl_jax import ppo
+
+    calls = []
+    real = ppo.ppo_train
+
+    def counting(key, state, mdp, config):
+        calls.append(config.num_updates)
+        return real(key, state, mdp, config)
+
+    monkeypatch.setattr(ppo, "ppo_train", counting)
+    env = envs.make("pendulum", horizon=10)
+    base = dataclasses.replace(TINY, method="tsr", model_steps=2, ppo=dataclasses.replace(TINY.ppo, num_updates=4))
+    for placement, want in (("outer_step", [4]), ("model_step", [2])):  # traced once; the scan repeats it model_steps times
+        calls.clear()
+        trainer = make_trainer(env, dataclasses.replace(base, policy_updates=placement))
+        _, metrics = jax.eval_shape(lambda k: trainer.chunk(trainer.init(k), 1), jax.random.key(0))
+        assert calls == want, (placement, calls)
+    with pytest.raises(ValueError, match="policy_updates='model_step' splits ppo.num_updates"):
+        dataclasses.replace(base, policy_updates="model_step", model_steps=3)
+    with pytest.raises(ValueError, match="TrainConfig.policy_updates must be one of"):
+        dataclasses.replace(base, policy_updates="sometimes")
