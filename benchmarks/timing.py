@@ -12,7 +12,7 @@ import numpy as np
 
 def block(tree):
     """Waits for every array in ``tree``."""
-    return jax.tree_util.tree_map(lambda x: x.block_until_ready() if hasattr(x, "block_until_ready") else x, tree)
+    return jax.tree.map(lambda x: x.block_until_ready() if hasattr(x, "block_until_ready") else x, tree)
 
 
 def compile_seconds(jitted, *args) -> tuple[float, object]:

@@ -78,7 +78,7 @@ def _check_batch(buffer: ReplayBuffer, batch: Pytree) -> int:
         raise ValueError(f"batch must have the buffer's trajectory structure {want}, got {got}")
     sizes = set()
     for path, stored, leaf in zip(
-        (jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(buffer.data)[0]),
+        (jax.tree_util.keystr(p) for p, _ in jax.tree.flatten_with_path(buffer.data)[0]),
         jax.tree.leaves(buffer.data),
         jax.tree.leaves(batch),
     ):

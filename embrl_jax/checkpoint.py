@@ -48,7 +48,7 @@ def _is_key(x) -> bool:
 
 
 def _to_storable(tree):
-    return jax.tree_util.tree_map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+    return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
 
 
 def _step_dir(directory: str, step: int) -> str:
@@ -215,8 +215,8 @@ def restore(directory: str, like, step: int | None = None):
             warnings.simplefilter("ignore")
             gc.collect()
         raise CheckpointError(failure)
-    leaves_like, treedef = jax.tree_util.tree_flatten(target)
-    leaves_got = jax.tree_util.tree_leaves(restored)
+    leaves_like, treedef = jax.tree.flatten(target)
+    leaves_got = jax.tree.leaves(restored)
     if len(leaves_got) != len(leaves_like):
         raise CheckpointError(f"checkpoint of step {step} has a different structure than the expected state")
     for want, got in zip(leaves_like, leaves_got):
@@ -227,6 +227,6 @@ def restore(directory: str, like, step: int | None = None):
             )
     rewrapped = [
         jax.random.wrap_key_data(got, impl=jax.random.key_impl(orig)) if _is_key(orig) else got
-        for orig, got in zip(jax.tree_util.tree_leaves(like), leaves_got)
+        for orig, got in zip(jax.tree.leaves(like), leaves_got)
     ]
-    return jax.tree_util.tree_unflatten(treedef, rewrapped)
+    return jax.tree.unflatten(treedef, rewrapped)
