@@ -24,7 +24,7 @@ consumed by the zero carry. A step predicts the mean and noise of
 ``o_{t+1}`` from ``(carry_t, o_t, a_t)``, samples it and advances the carry
 with it. The policy sees all of ``x_t``: the carry alone is what the model
 needs to predict, but the observation is kept beside it so that the policy
-has what OR's has plus the summary (ROR can only gain from the memory). On the
+input holds OR's whole input plus the summary of the history. On the
 true system the same LSTM runs as the ``OnlineFilter`` (``recurrent_filter``)
 on the real observations and actions; its belief is ``(carry, observation)``
 and its summary the same flat vector, so the policy trained in the model acts
