@@ -140,9 +140,9 @@ def linear_sum_assignment(
       ValueError: when ``cost`` is not a non-empty matrix or a mask has the
         wrong shape.
 
-    >>> import jax.numpy as jnp
+    >>> import jax, jax.numpy as jnp
     >>> from envs.assignment import linear_sum_assignment
-    >>> result = linear_sum_assignment(jnp.array([[4.0, 1.0, 3.0], [2.0, 0.0, 5.0], [3.0, 2.0, 2.0]]))
+    >>> result = jax.jit(linear_sum_assignment)(jnp.array([[4.0, 1.0, 3.0], [2.0, 0.0, 5.0], [3.0, 2.0, 2.0]]))
     >>> result.row_to_col.tolist(), float(result.cost)
     ([1, 0, 2], 5.0)
     """

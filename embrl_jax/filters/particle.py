@@ -468,8 +468,8 @@ def pf_step(
     >>> ssm = GaussianSSM(lambda s, a: s + a, lambda s: s, jnp.eye(1), jnp.eye(1),
     ...                   jnp.zeros(1), jnp.eye(1))
     >>> key_init, key_step = jax.random.split(jax.random.PRNGKey(0))
-    >>> belief = pf_init(key_init, ssm, jnp.ones(1), 100)
-    >>> belief = pf_step(key_step, ssm, belief, jnp.ones(1), jnp.full(1, 2.0))
+    >>> belief = jax.jit(lambda k: pf_init(k, ssm, jnp.ones(1), 100))(key_init)
+    >>> belief = jax.jit(lambda k, b: pf_step(k, ssm, b, jnp.ones(1), jnp.full(1, 2.0)))(key_step, belief)
     >>> belief.particles.shape, belief.log_weights.shape
     ((100, 1), (100,))
     """
