@@ -8,9 +8,11 @@ hashable and static under ``jax.jit``) with two faces:
   ``transition(key, s, a) -> s'``, ``observe(key, s) -> o``,
   ``reward(s, a, s') -> ()`` and ``terminal(s) -> bool``;
 * the **parts a learner may know**: ``observation_fn``, ``observation_cov``,
-  ``init_mean``, ``init_cov``, ``reward_known``, ``observation_log_prob`` and
-  ``true_ssm()``, the exact ``GaussianSSM`` of the simulator (used by TSR, by
-  tests and for reference filtering).
+  ``init_mean``, ``init_cov``, ``reward_known``, ``observation_log_prob``,
+  optionally ``observation_reward(o, a, o') -> ()`` (the reward of a task
+  whose reward depends only on observed coordinates, for the
+  observation-space baselines), and ``true_ssm()``, the exact ``GaussianSSM``
+  of the simulator (used by TSR, by tests and for reference filtering).
 
 In the DESIGN.md convention ``s_{t+1} = f(s_t, clip(a_t)) + v``, ``v ~ N(0,
 Q)``; ``o_t = g(s_t) + w``, ``w ~ N(0, R)``; ``s_0 ~ N(mu0, Sigma0)``, and

@@ -105,6 +105,10 @@ class GaussianTask:
     action_dim: ClassVar[int]
     reward_known: ClassVar[bool] = True
     observation_log_prob: ClassVar[None] = None
+    # A task whose reward depends only on observed coordinates defines
+    # observation_reward(o, a, o') -> (); the observation-space baselines then
+    # use it instead of learning a reward model.
+    observation_reward: ClassVar[None] = None
     _positive: ClassVar[tuple[str, ...]] = ()
     _nonnegative: ClassVar[tuple[str, ...]] = ()
     _vectors: ClassVar[dict[str, int]] = {}

@@ -121,8 +121,12 @@ class OccludedCartpole(GaussianTask):
 
     def reward(self, state: jax.Array, action: jax.Array, next_state: jax.Array) -> jax.Array:
         """``cos(theta') - position_cost x'^2``; ``()``."""
-        del state, action
-        return jnp.cos(next_state[1]) - self.position_cost * next_state[0] ** 2
+        return self.observation_reward(state[:2], action, next_state[:2])
+
+    def observation_reward(self, observation: jax.Array, action: jax.Array, next_observation: jax.Array) -> jax.Array:
+        """The reward from the observed ``o' = [x', theta']`` (it depends on nothing else); ``()``."""
+        del observation, action
+        return jnp.cos(next_observation[1]) - self.position_cost * next_observation[0] ** 2
 
     def prior_model(self, index: int) -> "OccludedCartpole":
         """The task with the paper's misspecified constants ``f~1`` or ``f~2``.

@@ -132,7 +132,11 @@ class TwoLinkArm(GaussianTask):
 
     def reward(self, state: jax.Array, action: jax.Array, next_state: jax.Array) -> jax.Array:
         """``-||ee(q') - target|| - ctrl_cost ||a||^2``; ``()``."""
-        del state
-        target = jnp.asarray(self.target, next_state.dtype)
-        distance = jnp.linalg.norm(self.end_effector(next_state[:2]) - target)
+        return self.observation_reward(state[:2], action, next_state[:2])
+
+    def observation_reward(self, observation: jax.Array, action: jax.Array, next_observation: jax.Array) -> jax.Array:
+        """The reward from the observed joint angles ``o' = q'`` (it depends on nothing else); ``()``."""
+        del observation
+        target = jnp.asarray(self.target, next_observation.dtype)
+        distance = jnp.linalg.norm(self.end_effector(next_observation) - target)
         return -distance - self.ctrl_cost * jnp.sum(action**2)

@@ -3,6 +3,7 @@
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -160,3 +161,24 @@ def test_ppo_after_every_model_step_splits_the_updates(monkeypatch):
         dataclasses.replace(base, policy_updates="model_step", model_steps=3)
     with pytest.raises(ValueError, match="TrainConfig.policy_updates must be one of"):
         dataclasses.replace(base, policy_updates="sometimes")
+
+
+@pytest.mark.parametrize(
+    "env_name, method, known",
+    [("two_link_arm", "or", True), ("occluded_cartpole", "ror", True), ("lidar_nav", "or", False), ("pendulum", "or", True)],
+)
+def test_observation_methods_use_a_known_observation_reward(env_name, method, known):
+    """OR/ROR use the task's reward of observations where it exists, and learn one only where it does not."""
+    env = envs.make(env_name)
+    learner = make_learner(env, dataclasses.replace(TINY, method=method))
+    state = learner.init(jax.random.key(0))
+    x, x_next = jax.random.normal(jax.random.key(1), (2, learner.policy_dim))
+    a = jnp.full((env.action_dim,), 0.3)
+    got = learner.reward(state)(x, a, x_next)
+    if not known:  # the reward model's output: it moves with the model's parameters
+        shifted = state._replace(reward=jax.tree.map(lambda p: p + 0.5, state.reward))
+        assert float(learner.reward(shifted)(x, a, x_next)) != float(got)
+        return
+    o, o_next = x[-env.obs_dim :], x_next[-env.obs_dim :]  # ROR's state ends with the observation
+    want = env.reward(o, a, o_next) if env.obs_dim == env.state_dim else env.observation_reward(o, a, o_next)
+    np.testing.assert_allclose(got, want, rtol=1e-6)

@@ -66,13 +66,18 @@ def gaussian_mdp(env, known, reward: Callable[[ModelState], RewardFn]) -> Callab
     return mdp
 
 
-def state_reward(env, learn_reward: bool) -> Callable[[em.EMState], RewardFn]:
-    """The task's reward, or the learned reward model where the learner must learn it."""
+def state_reward(known: RewardFn | None) -> Callable[[em.EMState], RewardFn]:
+    """The known reward ``known``, or (``None``) the reward model the learner fits."""
 
     def reward(state: em.EMState) -> RewardFn:
-        return models.reward_fn(state.reward) if learn_reward else env.reward
+        return models.reward_fn(state.reward) if known is None else known
 
     return reward
+
+
+def task_reward(env) -> RewardFn | None:
+    """The task's reward on states where the learner may use it, else ``None`` (learned)."""
+    return env.reward if env.reward_known else None
 
 
 def filtered(

@@ -40,7 +40,7 @@ def learner(
     Returns:
       ``ModelLearner`` over ``em.EMState``.
     """
-    reward = base.state_reward(env, learn_reward=not env.reward_known)
+    reward = base.state_reward(base.task_reward(env))
 
     def init(key: jax.Array) -> em.EMState:
         return em.em_init(key, env, em_config)

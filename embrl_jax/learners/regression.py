@@ -47,7 +47,7 @@ def tsr(env, em_config: em.EMConfig, execution: Callable[[GaussianSSM], online.O
         the learned model (with the inflated ``Q_hat``, as EMBRL's).
     """
     learn_reward = not env.reward_known
-    reward = base.state_reward(env, learn_reward)
+    reward = base.state_reward(base.task_reward(env))
     return base.ModelLearner(
         init=lambda key: em.em_init(key, env, em_config),
         step=_step(em_config, learn_reward, lambda batch: batch.states),
@@ -146,6 +146,23 @@ def _encoded_parts(env) -> SimpleNamespace:
     )
 
 
+def observation_reward(env) -> base.RewardFn | None:
+    """The reward as a function of observations ``r(o, a, o')``, where the learner may compute it, else ``None``.
+
+    The task's reward where observations are the state (``obs_dim ==
+    state_dim``; the paper's OR applies the known reward to what it
+    predicts), the task's ``observation_reward`` where it declares one (a
+    reward of observed coordinates only, e.g. the two-link arm's joint angles
+    or the cart-pole's ``x, theta``), and ``None`` (a reward model is learned
+    on observations) otherwise or when the reward is not known at all.
+    """
+    if not env.reward_known:
+        return None
+    if env.obs_dim == env.state_dim and obs_shape(env) == (env.obs_dim,):
+        return env.reward
+    return getattr(env, "observation_reward", None)
+
+
 def observation_regression(env, em_config: em.EMConfig) -> base.ModelLearner:
     """Observation regression (OR): the observation is treated as the state.
 
@@ -162,8 +179,9 @@ def observation_regression(env, em_config: em.EMConfig) -> base.ModelLearner:
     encode, dim = observation_encoding(env)
     inputs_of = (lambda batch: batch.observations) if flat else (lambda batch: encode_batch(encode, batch.observations))
     is_state = env.obs_dim == env.state_dim
-    learn_reward = (not env.reward_known) or not is_state
-    reward = base.state_reward(env, learn_reward)
+    known = observation_reward(env)
+    learn_reward = known is None
+    reward = base.state_reward(known)
     return base.ModelLearner(
         init=lambda key: em.em_init(key, env, em_config, state_dim=dim),
         step=_step(em_config, learn_reward, inputs_of),

@@ -10,8 +10,8 @@ counterpart of ``em.regression_loss``), with the dynamics optimizer, weight
 decay, noise floor and number of gradient steps (``em_iterations *
 m_steps`` per model step) of every other method, on the same batches, with
 backpropagation through whole episodes. Where the reward is not a known
-function of the observation (``not env.reward_known`` or ``obs_dim !=
-state_dim``, OR's rule) a reward model is fitted by ``em.fit_reward`` on the
+function of the observation (``regression.observation_reward``, OR's rule) a
+reward model is fitted by ``em.fit_reward`` on the
 model's states (below), as OR fits one on observations.
 
 What the policy sees (our reading of a detail the paper leaves open; it says
@@ -297,7 +297,8 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
     flat = obs_shape(env) == (env.obs_dim,)
     parts = regression.observation_parts(env)
     fill = parts.init_mean
-    learn_reward = (not env.reward_known) or env.obs_dim != env.state_dim
+    known = regression.observation_reward(env)
+    learn_reward = known is None
     cell_size = int(em_config.hidden[0])
     policy_dim = 2 * cell_size + obs_dim
 
@@ -320,7 +321,7 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
     def reward(state: RORState) -> base.RewardFn:
         if learn_reward:
             return models.reward_fn(state.reward)
-        return lambda x, a, x_next: env.reward(x[2 * cell_size :], a, x_next[2 * cell_size :])
+        return lambda x, a, x_next: known(x[2 * cell_size :], a, x_next[2 * cell_size :])
 
     def mdp(state: RORState) -> ppo.ModelMDP:
         return recurrent_mdp(
