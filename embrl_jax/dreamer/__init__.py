@@ -9,7 +9,18 @@ jittable, vmappable function) and ``config`` (``DreamerConfig``, our small
 preset, and ``tiny_config`` for tests).
 """
 
-from embrl_jax.dreamer.agent import AgentState, LossInfo, Steps, agent_init, loss_fn, steps_from_episodes, update
+from embrl_jax.dreamer.agent import (
+    AgentState,
+    LossInfo,
+    Steps,
+    WorldModelInfo,
+    agent_init,
+    loss_fn,
+    open_loop_rewards,
+    steps_from_episodes,
+    update,
+    world_model_loss,
+)
 from embrl_jax.dreamer.config import DreamerConfig, tiny_config
 from embrl_jax.dreamer.ops import (
     PercentileNorm,
@@ -45,12 +56,14 @@ __all__ = [
     "LossInfo",
     "PercentileNorm",
     "Steps",
+    "WorldModelInfo",
     "agent_init",
     "dreamer_optimizer",
     "kl_balance_losses",
     "lambda_return",
     "loss_fn",
     "make_dreamer_trainer",
+    "open_loop_rewards",
     "percentile_norm_init",
     "percentile_norm_stats",
     "percentile_norm_update",
@@ -65,4 +78,5 @@ __all__ = [
     "twohot_loss",
     "twohot_mean",
     "update",
+    "world_model_loss",
 ]
