@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from embrl_jax import checks
+
 Pytree = Any
 
 
@@ -55,8 +57,7 @@ def buffer_init(example_trajectory: Pytree, capacity: int) -> ReplayBuffer:
     >>> buf.data["actions"].shape, int(buf.size)
     ((3, 5, 1), 0)
     """
-    if not isinstance(capacity, (int, np.integer)) or isinstance(capacity, bool) or capacity < 1:
-        raise ValueError(f"capacity must be an int >= 1, got {capacity!r}")
+    checks.positive_int("capacity", capacity)
     leaves = jax.tree.leaves(example_trajectory)
     if not leaves:
         raise ValueError("example_trajectory must contain at least one array")
@@ -162,9 +163,8 @@ def buffer_sample(key: jax.Array, buffer: ReplayBuffer, batch_size: int) -> Pytr
     >>> sorted(buffer_sample(jax.random.PRNGKey(0), buf, 2).tolist())
     [1.0, 2.0]
     """
-    if not isinstance(batch_size, (int, np.integer)) or isinstance(batch_size, bool) or batch_size < 1:
-        raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
-    if not isinstance(buffer.size, jax.core.Tracer) and int(buffer.size) == 0:
+    checks.positive_int("batch_size", batch_size)
+    if checks.is_concrete(buffer.size) and int(buffer.size) == 0:
         raise ValueError("cannot sample from an empty buffer; add trajectories first")
     capacity = buffer.capacity
     key_subset, key_replace = jax.random.split(key)

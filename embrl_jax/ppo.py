@@ -90,7 +90,7 @@ import numpy as np
 import optax
 from jax.typing import ArrayLike
 
-from embrl_jax import linalg
+from embrl_jax import checks, linalg
 from embrl_jax.ssm import GaussianSSM
 
 _OBS_CLIP = 10.0  # normalized observations beyond 10 std are outliers; clipping keeps the MLP inputs bounded
@@ -189,10 +189,6 @@ def mdp_from_ssm(
     )
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
 def _clip_action(action: jax.Array, low: ArrayLike, high: ArrayLike) -> jax.Array:
     """``clip(action (..., A), low (A,), high (A,))`` with explicit broadcasting."""
     low = jnp.broadcast_to(jnp.asarray(low, action.dtype), action.shape)
@@ -202,13 +198,12 @@ def _clip_action(action: jax.Array, low: ArrayLike, high: ArrayLike) -> jax.Arra
 
 def _check_mdp(mdp: ModelMDP, state_dim: int, action_dim: int) -> None:
     """Raises ``ValueError`` when ``mdp`` does not fit a policy for ``(D,) -> (A,)`` (at trace time)."""
-    if not isinstance(mdp.horizon, (int, np.integer)) or isinstance(mdp.horizon, bool) or mdp.horizon < 1:
-        raise ValueError(f"mdp.horizon must be a Python int >= 1, got {mdp.horizon!r}")
+    checks.positive_int("mdp.horizon", mdp.horizon)
     for name in ("action_low", "action_high"):
         shape = tuple(np.shape(getattr(mdp, name)))
         if shape != (action_dim,):
             raise ValueError(f"mdp.{name} must have shape (A,) = ({action_dim},) to match the policy, got {shape}")
-    if _is_concrete(mdp.action_low) and _is_concrete(mdp.action_high):
+    if checks.is_concrete(mdp.action_low) and checks.is_concrete(mdp.action_high):
         if np.any(np.asarray(mdp.action_low) > np.asarray(mdp.action_high)):
             raise ValueError("mdp.action_low must be <= mdp.action_high elementwise")
     key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
@@ -264,27 +259,11 @@ class PPOConfig:
     normalize_advantages: bool = True  # per-minibatch standardization makes lr independent of reward scale
 
     def __post_init__(self):
-        def _int(name, minimum):
-            value = getattr(self, name)
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
-                raise ValueError(f"PPOConfig.{name} must be an int >= {minimum}, got {value!r}")
-
         def _float(name, low, high, low_open=False, high_open=False, allow_inf=False):
-            value = getattr(self, name)
-            ok = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
-            if ok:
-                value = float(value)
-                ok = not math.isnan(value) and (allow_inf or math.isfinite(value))
-                above = value > low if low_open else value >= low
-                below = value < high if high_open else value <= high
-                ok = ok and above and below
-            if not ok:
-                kind = "a number" if allow_inf else "a finite number"
-                interval = f"{'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
-                raise ValueError(f"PPOConfig.{name} must be {kind} in {interval}, got {getattr(self, name)!r}")
+            checks.number_in(f"PPOConfig.{name}", getattr(self, name), low, high, low_open, high_open, not allow_inf)
 
         for name in ("num_envs", "rollout_length", "num_updates", "num_epochs", "num_minibatches"):
-            _int(name, 1)
+            checks.positive_int(f"PPOConfig.{name}", getattr(self, name))
         _float("learning_rate", 0.0, math.inf, low_open=True, high_open=True)
         _float("gamma", 0.0, 1.0)
         _float("gae_lambda", 0.0, 1.0)
@@ -301,7 +280,7 @@ class PPOConfig:
         if (
             not isinstance(sizes, tuple)
             or not sizes
-            or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 1 for s in sizes)
+            or not all(checks.is_int(s) and s >= 1 for s in sizes)
         ):
             raise ValueError(f"PPOConfig.hidden_sizes must be a non-empty tuple of ints >= 1, got {sizes!r}")
         if self.batch_size % self.num_minibatches:
@@ -891,8 +870,7 @@ def ppo_init(key: jax.Array, config: PPOConfig, obs_dim: int, action_dim: int) -
     (1,)
     """
     for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim)):
-        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        checks.positive_int(name, value)
     key_policy, key_value = jax.random.split(key)
     dummy = jnp.zeros((obs_dim,))
     policy = GaussianPolicy(action_dim, tuple(config.hidden_sizes), config.init_log_std).init(key_policy, dummy)
@@ -1061,8 +1039,7 @@ def episode_returns(
     Returns:
       ``(E,)``.
     """
-    if not isinstance(num_episodes, (int, np.integer)) or isinstance(num_episodes, bool) or num_episodes < 1:
-        raise ValueError(f"num_episodes must be an int >= 1, got {num_episodes!r}")
+    checks.positive_int("num_episodes", num_episodes)
     state_dim = _input_dim(state.params.policy)
     action_dim = int(state.params.policy["params"]["mean"]["kernel"].shape[1])
     _check_mdp(mdp, state_dim, action_dim)

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from embrl_jax import buffer as replay
-from embrl_jax import em, ppo
+from embrl_jax import checks, em, ppo
 from embrl_jax.learners import METHODS, ModelLearner, make_learner
 from embrl_jax.rollout import Execution, explore, run_policy
 from embrl_jax.task import TaskTrajectory
@@ -111,8 +111,7 @@ class TrainConfig:
     ppo: ppo.PPOConfig = dataclasses.field(default_factory=lambda: ppo.PPOConfig(num_updates=20))
 
     def __post_init__(self):
-        if self.method not in METHODS:
-            raise ValueError(f"TrainConfig.method must be one of {METHODS}, got {self.method!r}")
+        checks.choice("TrainConfig.method", self.method, METHODS)
         for name in (
             "num_outer_steps",
             "trajectories_per_step",
@@ -122,21 +121,15 @@ class TrainConfig:
             "eval_episodes",
             "execution_particles",
         ):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"TrainConfig.{name} must be a positive int, got {value!r}")
+            checks.positive_int(f"TrainConfig.{name}", getattr(self, name))
         if self.exploration_cov < 0:
             raise ValueError(f"TrainConfig.exploration_cov must be >= 0, got {self.exploration_cov!r}")
         if self.batch_size > self.buffer_capacity:
             raise ValueError(
                 f"TrainConfig.batch_size ({self.batch_size}) must not exceed buffer_capacity ({self.buffer_capacity})"
             )
-        if self.execution_filter not in EXECUTION_FILTERS:
-            raise ValueError(
-                f"TrainConfig.execution_filter must be one of {EXECUTION_FILTERS}, got {self.execution_filter!r}"
-            )
-        if self.policy_updates not in POLICY_UPDATES:
-            raise ValueError(f"TrainConfig.policy_updates must be one of {POLICY_UPDATES}, got {self.policy_updates!r}")
+        checks.choice("TrainConfig.execution_filter", self.execution_filter, EXECUTION_FILTERS)
+        checks.choice("TrainConfig.policy_updates", self.policy_updates, POLICY_UPDATES)
         if self.policy_updates == "model_step" and self.ppo.num_updates % self.model_steps:
             raise ValueError(
                 f"TrainConfig.policy_updates='model_step' splits ppo.num_updates ({self.ppo.num_updates}) over "

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from embrl_jax import checks
 from embrl_jax.ssm import GaussianSSM
 
 
@@ -85,10 +86,6 @@ def body_velocity_step(state: jax.Array, forward, lateral, turn_rate, dt: float)
     return jnp.stack([x + dx, y + dy, theta + 2.0 * half])
 
 
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-
-
 @dataclasses.dataclass(frozen=True)
 class GaussianTask:
     """Base of the built-in tasks (not registered itself).
@@ -116,12 +113,10 @@ class GaussianTask:
 
     def __post_init__(self):
         for name in self._counts:
-            value = getattr(self, name)
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{type(self).__name__}: {name} must be a positive int, got {value!r}")
+            checks.positive_int(f"{type(self).__name__}: {name}", getattr(self, name))
         for name in self._positive + self._nonnegative:
             value = getattr(self, name)
-            if not _is_number(value) or not math.isfinite(value):
+            if not checks.is_number(value) or not math.isfinite(value):
                 raise ValueError(f"{type(self).__name__}: {name} must be a finite number, got {value!r}")
             if name in self._positive and value <= 0:
                 raise ValueError(f"{type(self).__name__}: {name} must be > 0, got {value!r}")
@@ -129,7 +124,7 @@ class GaussianTask:
                 raise ValueError(f"{type(self).__name__}: {name} must be >= 0, got {value!r}")
         for name, length in self._vectors.items():
             value = getattr(self, name)
-            ok = isinstance(value, tuple) and len(value) == length and all(_is_number(v) for v in value)
+            ok = isinstance(value, tuple) and len(value) == length and all(checks.is_number(v) for v in value)
             if not ok or not all(math.isfinite(v) for v in value):
                 raise ValueError(
                     f"{type(self).__name__}: {name} must be a tuple of {length} finite numbers, got {value!r}"

@@ -55,6 +55,7 @@ from brax import base as brax_base
 from brax import envs as brax_envs
 from brax.envs import base as brax_env_base
 
+from embrl_jax import checks
 from embrl_jax.ssm import GaussianSSM
 from embrl_jax.task import POMDP, check_task, obs_shape
 
@@ -212,8 +213,7 @@ class BraxPOMDP:
     observation_log_prob = None
 
     def __post_init__(self):
-        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
-            raise ValueError(f"BraxPOMDP: horizon must be a positive int, got {self.horizon!r}")
+        checks.positive_int("BraxPOMDP: horizon", self.horizon)
         if not (isinstance(self.obs_noise, (int, float)) and math.isfinite(self.obs_noise) and self.obs_noise > 0):
             raise ValueError(f"BraxPOMDP: obs_noise must be a finite number > 0, got {self.obs_noise!r}")
         spec = _SPECS.get(self.env_name)

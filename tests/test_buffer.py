@@ -108,9 +108,9 @@ def test_works_inside_scan_and_vmap():
 
 
 def test_errors():
-    with pytest.raises(ValueError, match="capacity must be an int >= 1"):
+    with pytest.raises(ValueError, match="capacity must be a positive int"):
         buffer_init(_example(), capacity=0)
-    with pytest.raises(ValueError, match="capacity must be an int >= 1"):
+    with pytest.raises(ValueError, match="capacity must be a positive int"):
         buffer_init(_example(), capacity=2.0)
     with pytest.raises(ValueError, match="at least one array"):
         buffer_init({}, capacity=2)
@@ -126,5 +126,5 @@ def test_errors():
     with pytest.raises(ValueError, match="structure"):
         buffer_add(buf, {"states": np.zeros((1, T + 1, D))})
     buf = buffer_add(buf, _batch([1]))
-    with pytest.raises(ValueError, match="batch_size must be an int >= 1"):
+    with pytest.raises(ValueError, match="batch_size must be a positive int"):
         buffer_sample(jax.random.PRNGKey(0), buf, 0)

@@ -71,7 +71,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from embrl_jax import linalg
+from embrl_jax import checks, linalg
 from embrl_jax.filters import resampling as resampling_lib
 from embrl_jax.ssm import (
     GaussianSSM,
@@ -117,9 +117,7 @@ class ParticleFilterResult(NamedTuple):
 
 
 def _check_positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be a positive int, got {value!r}")
-    return int(value)
+    return checks.positive_int(name, value)
 
 
 def _check_threshold(ess_threshold) -> float:

@@ -28,17 +28,16 @@ import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.typing import ArrayLike
+
+from embrl_jax import checks
 
 SCHEMES = ("systematic", "stratified", "multinomial")
 """Names accepted by ``resample`` (and the particle filter's ``resampling``)."""
 
 
 def _check_num_samples(num_samples) -> int:
-    if isinstance(num_samples, bool) or not isinstance(num_samples, (int, np.integer)) or num_samples < 1:
-        raise ValueError(f"num_samples must be a positive int, got {num_samples!r}")
-    return int(num_samples)
+    return checks.positive_int("num_samples", num_samples)
 
 
 def _check_log_weights(log_weights) -> jax.Array:

@@ -22,7 +22,7 @@ from tests.envs import _controllers
 from tests.envs._stats import assert_better, assert_gaussian_moments
 
 NUM_SAMPLES = 4000  # Monte Carlo draws per moment check
-NUM_EPISODES = 16  # rollouts per policy
+NUM_EPISODES = 64  # rollouts per policy: random cart-pole returns are heavy-tailed (sd 73 over 64 episodes), and 16 left the 5-SE margin to chance
 
 
 def cartpole_lqr_gain(env) -> np.ndarray:
