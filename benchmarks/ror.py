@@ -6,18 +6,19 @@ One model-learning step is ``em_iterations * m_steps`` (3 x 20, the
 defaults) optimizer steps for both: OR's on its feed-forward one-step MSE,
 ROR's on the LSTM's, backpropagated through whole episodes; with the
 ``TrainConfig`` defaults (hidden (64, 64): ROR's LSTM has 64 units), plus the
-reward fit where the task's reward must be learned (both do it on
-occluded_cartpole, ``obs_dim != state_dim``). Compile time is reported
+reward fit where the task's reward must be learned (neither fits one on
+occluded_cartpole, whose reward is a function of the observed ``x, theta``).
+Compile time is reported
 separately; run time is the median of interleaved repeats of the jitted step;
 the ratio is ROR's time over OR's in the same run.
 
 Measured (2 shared x86_64 CPU cores, jax 0.10.2 on cpu, 5 repeats)::
 
     | task              | method | compile (s) | step (s) | ROR / OR |
-    | occluded_cartpole | or     | 2.9         | 0.218    | 1        |
-    | occluded_cartpole | ror    | 10.0        | 1.522    | 7.0      |
+    | occluded_cartpole | or     | 3.7         | 0.125    | 1        |
+    | occluded_cartpole | ror    | 10.3        | 1.458    | 11.7     |
 
-The LSTM's 100 sequential steps, forward and backward, cost the 7x. A ROR
+The LSTM's 100 sequential steps, forward and backward, cost the 12x. A ROR
 step is still well below one P-EMBRL model-learning step on pendulum (about
 7 to 10 s on this machine, README).
 """
