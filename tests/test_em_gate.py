@@ -5,7 +5,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from embrl_jax import em, models
 from embrl_jax.filters.kalman import extended_kalman_smoother

@@ -6,6 +6,7 @@ import types
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from embrl_jax import em, models
@@ -41,7 +42,8 @@ def test_known_noise_stays_fixed_while_the_network_learns():
     np.testing.assert_allclose(models.noise_cov(state.dynamics), true_cov, rtol=1e-6, atol=1e-9)
     np.testing.assert_array_equal(new_state.dynamics.chol_raw, state.dynamics.chol_raw)
     np.testing.assert_allclose(np.asarray(infos.q_diag), np.broadcast_to(np.diag(true_cov), (3, 2)), rtol=1e-6)
-    moved = [np.max(np.abs(a - b)) for a, b in zip(jax.tree.leaves(new_state.dynamics.net), jax.tree.leaves(state.dynamics.net))]
+    moved = jax.tree.map(lambda a, b: float(np.max(np.abs(a - b))), new_state.dynamics.net, state.dynamics.net)
+    moved = jax.tree.leaves(moved)
     assert min(moved) > 1e-4, "every layer of the network is still learned"
     assert np.all(np.asarray(infos.accept_rate) > 0.0)
     # The E-step's inflated noise is built from the known one, with the offset's decay.
@@ -53,10 +55,9 @@ def test_known_noise_is_fixed_in_regression_too_and_needs_the_task_noise():
     env = _known_env()
     state = em.em_init(jax.random.key(0), env, _KNOWN)
     states, _ = _data(12, 6, 15)
-    new_state, info = jax.jit(
-        lambda s: em.regression_step(jax.random.key(1), s, jnp.asarray(states, jnp.float32), BATCH.actions, BATCH.rewards,
-                                     _KNOWN, False)  # fmt: skip
-    )(state)
+    inputs = jnp.asarray(states, jnp.float32)
+    step = jax.jit(lambda s: em.regression_step(jax.random.key(1), s, inputs, BATCH.actions, BATCH.rewards, _KNOWN, False))
+    new_state, _ = step(state)
     np.testing.assert_array_equal(new_state.dynamics.chol_raw, state.dynamics.chol_raw)
     assert not np.allclose(jax.tree.leaves(new_state.dynamics.net)[0], jax.tree.leaves(state.dynamics.net)[0])
     with pytest.raises(ValueError, match="EMConfig.known_noise needs a task with transition_cov"):
@@ -83,7 +84,8 @@ def test_gate_smoothing_steps_switches_to_the_smoother():
 
     @jax.jit
     def fraction(step):
-        return em.model_learning_step(jax.random.key(3), state._replace(step=step), BATCH, env, _SWITCH)[1].smoothed_fraction
+        _, info = em.model_learning_step(jax.random.key(3), state._replace(step=step), BATCH, env, _SWITCH)
+        return info.smoothed_fraction
 
     assert float(fraction(jnp.int32(1))) < 1.0
     assert float(fraction(jnp.int32(2))) == 1.0
@@ -97,14 +99,16 @@ def test_fit_reward_learns_a_reward_of_states():
     rewards = jnp.cos(states[:, 1:, 0]) - 0.1 * actions[..., 0] ** 2
     config = em.EMConfig(reward_steps=300, hidden=(32, 32))
     params = models.init_reward(jax.random.key(0), 2, 1, config.hidden)
-    opt_state = em.optax.adam(config.reward_learning_rate).init(params)
+    opt_state = optax.adam(config.reward_learning_rate).init(params)
     _, _, mse = jax.jit(lambda p, o: em.fit_reward(None, p, o, states, actions, rewards, config))(params, opt_state)
     assert float(mse) < 0.05 * float(jnp.var(rewards)), (mse, jnp.var(rewards))
 
 
 def test_learned_reward_is_fit_on_the_posterior_means():
     env = types.SimpleNamespace(**{**vars(_env(LINEAR)), "reward_known": False})
-    config = em.EMConfig(estimator="ekf", em_iterations=1, m_steps=2, gate_smoothing=False, reward_steps=5, hidden=(8, 8))
+    config = em.EMConfig(
+        estimator="ekf", em_iterations=1, m_steps=2, gate_smoothing=False, reward_steps=5, hidden=(8, 8)
+    )
     rewards = jnp.sum(BATCH.observations[:, 1:] ** 2, axis=-1)
     batch = BATCH._replace(rewards=rewards)
     state = em.em_init(jax.random.key(4), env, config)

@@ -77,8 +77,8 @@ def _ancestors_only(key, observations, actions):
     key_pf, key_trace, _ = jax.random.split(key, 3)
     pf = bootstrap_particle_filter(key_pf, TRUE, observations, actions, _ANCESTORS.num_particles)
     paths = trace_ancestors(key_trace, pf, _ANCESTORS.num_smoothed)
-    backward = em.e_step(key, TRUE, TRUE, observations, actions, dataclasses.replace(_ANCESTORS, particle_smoother="backward"),
-                         jnp.asarray(False))  # fmt: skip
+    config = dataclasses.replace(_ANCESTORS, particle_smoother="backward")
+    backward = em.e_step(key, TRUE, TRUE, observations, actions, config, jnp.asarray(False))
     return out, paths, particle_entropy(paths), backward.posterior.trajectories
 
 

@@ -67,7 +67,7 @@ def main(num=32, drifts=(0.0, 0.01, 0.03, 0.1, 0.3, 1.0), filter_offsets=(0.0, 0
             picked = {k: np.asarray(_choices(env, data, jnp.float32(drift), c, offset)) for k, c in CONFIGS.items()}
             agree = {k: int(np.sum(picked[k] == picked["ekf"])) for k in ("markov", "marginal")}
             counts = ", ".join(f"{k} {int(v.sum())}/{num}" for k, v in picked.items())
-            print(f"filter offset {offset}, drift {drift}: smoothed picked by {counts}; agree with ekf: {agree}", flush=True)
+            print(f"filter offset {offset}, drift {drift}: smoothed picked by {counts}; agree with ekf: {agree}")
 
 
 if __name__ == "__main__":
