@@ -95,6 +95,12 @@ class DreamerConfig:
     * float32 computation (official: bfloat16 activations), the library's
       default dtype.
 
+    Measured with these defaults (``num_outer_steps=60``, seed 0) on fully
+    observed pendulum (``envs.make("pendulum", obs_noise=1e-6)``): the
+    deterministic return rose from about random (12.7) to 65-80 after 3000
+    environment steps and to 99.0 (of 100; 32 episodes) after 6000 steps and
+    3000 updates, about 45 minutes on two CPU cores.
+
     Attributes:
       num_outer_steps: outer steps of ``train``.
       trajectories_per_step: real episodes collected per outer step.
