@@ -6,7 +6,10 @@ Each method runs ``make_train`` with its default ``TrainConfig`` (our
 choices, see ``embrl_jax/train.py``), all seeds in one ``jax.vmap``. Prints a
 markdown table: mean final return with a 95% Student-t interval, the score
 normalized as (method - random) / (TSR - random) when TSR is among the
-methods, and wall time. Writes ``runs/compare_<env>.json``.
+methods, and wall time. Writes ``--out`` (default
+``results/compare/<env>.json``): the command, the machine, the random return
+and each method's per-seed results, after each method (a killed run keeps the
+methods it finished; rerun the missing ones with ``--methods``).
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import argparse
 import dataclasses
 import json
 import os
+import sys
 import time
 
 import jax
@@ -33,13 +37,23 @@ def interval(values):
     return float(mean), float(half) if len(values) > 1 else float("nan")
 
 
+def _write(path: str, data: dict) -> None:
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(path + ".tmp", path)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="pendulum")
     parser.add_argument("--methods", default="p-embrl,or,tsr")
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--outer-steps", type=int, default=None)
+    parser.add_argument("--out", default=None, help="JSON file (default results/compare/<env>.json)")
     args = parser.parse_args()
+    out = args.out or os.path.join("results", "compare", f"{args.env}.json")
+    record = {"command": "python -m experiments.compare " + " ".join(sys.argv[1:]), "machine": machine()}
     env = envs.make(args.env)
     keys = jax.random.split(jax.random.key(0), args.seeds)
     rand = float(random_return(env, jax.random.key(123), 64))
@@ -60,6 +74,7 @@ def main():
             "seconds": time.perf_counter() - start,
         }
         print(method, results[method], flush=True)
+        _write(out, {**record, "random_return": rand, "results": results})
     tsr = np.mean(results["tsr"]["final_returns"]) if "tsr" in results else None
     print(f"\n{args.env}: {args.seeds} seeds, random policy return {rand:.1f}; machine: {machine()}\n")
     print("| method | final return (mean ± 95% CI) | normalized | model error | estimation error | wall (s, all seeds) |")
@@ -71,9 +86,6 @@ def main():
             f"| {method} | {mean:.1f} ± {half:.1f} | {norm} | {np.nanmean(r['model_error']):.4f} | "
             f"{np.nanmean(r['estimation_error']):.3f} | {r['seconds']:.0f} |"
         )
-    os.makedirs("runs", exist_ok=True)
-    with open(f"runs/compare_{args.env}.json", "w") as f:
-        json.dump({"random_return": rand, "results": results}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -141,7 +141,8 @@ def _one_line_error(capsys, argv, message):
         (["train", "--env-arg", "nope=1"], "task 'pendulum' has no constant 'nope'"),
         (["train", "--env-arg", "horizon=x"], "--env-arg horizon: expected an int, got 'x'"),
         (["train", "--env-arg", "horizon=0"], "horizon"),
-        (["train", "--env", "landmark_nav", "--method", "or"], "method 'or' models observations as states"),
+        # (OR regresses landmark_nav's encoded detections since ROR came; a task without a prior model is refused)
+        (["train", "--env", "pendulum", "--method", "po-1"], "method 'po-1' needs a task with prior models"),
         (["compare", "--methods", "tsr,dreamer"], "unknown method 'dreamer'"),
         (["compare", "--methods", ","], "--methods needs at least one method"),
         (["compare", "--methods", "tsr,tsr"], "--methods lists a method twice"),
