@@ -8,8 +8,10 @@ markdown table: mean final return with a 95% Student-t interval, the score
 normalized as (method - random) / (TSR - random) when TSR is among the
 methods, and wall time. Writes ``--out`` (default
 ``results/compare/<env>.json``): the command, the machine, the random return
-and each method's per-seed results, after each method (a killed run keeps the
-methods it finished; rerun the missing ones with ``--methods``).
+and each method's per-seed results, after each method. It resumes: methods
+already in the file (for the same seeds and outer steps) are kept and not
+run again, so a killed run continues with the next method, and a later
+``--methods`` adds methods to the same table.
 """
 
 from __future__ import annotations
@@ -37,6 +39,17 @@ def interval(values):
     return float(mean), float(half) if len(values) > 1 else float("nan")
 
 
+def _read(path: str, setup: dict) -> dict:
+    """The results already in ``path`` for the same setup (empty if none; an error if the setup differs)."""
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        data = json.load(f)
+    if data.get("setup") != setup:
+        raise SystemExit(f"{path} holds results for {data.get('setup')}, not {setup}: pass another --out")
+    return data
+
+
 def _write(path: str, data: dict) -> None:
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     with open(path + ".tmp", "w") as f:
@@ -53,12 +66,18 @@ def main():
     parser.add_argument("--out", default=None, help="JSON file (default results/compare/<env>.json)")
     args = parser.parse_args()
     out = args.out or os.path.join("results", "compare", f"{args.env}.json")
-    record = {"command": "python -m experiments.compare " + " ".join(sys.argv[1:]), "machine": machine()}
+    command = "python -m experiments.compare " + " ".join(sys.argv[1:])
+    setup = {"env": args.env, "seeds": args.seeds, "outer_steps": args.outer_steps}
+    previous = _read(out, setup)
     env = envs.make(args.env)
     keys = jax.random.split(jax.random.key(0), args.seeds)
     rand = float(random_return(env, jax.random.key(123), 64))
-    results = {}
+    results = previous.get("results", {})
+    record = {"setup": setup, "commands": previous.get("commands", []) + [command], "machine": machine()}
     for method in args.methods.split(","):
+        if method in results:
+            print(f"{method}: kept from {out}", flush=True)
+            continue
         config = TrainConfig(method=method)
         if args.outer_steps:
             config = dataclasses.replace(config, num_outer_steps=args.outer_steps)
