@@ -152,7 +152,6 @@ def type_name(hint) -> str:
 
 
 def _add_run_flags(parser: argparse.ArgumentParser, with_method: bool) -> None:
-    from embrl_jax import em, ppo
     from embrl_jax.train import TrainConfig
 
     run = parser.add_argument_group("run")
@@ -164,12 +163,11 @@ def _add_run_flags(parser: argparse.ArgumentParser, with_method: bool) -> None:
     run.add_argument("--keep-checkpoints", type=int, metavar="N", help="checkpoints kept, 0: all (default: 3)")
     run.add_argument("--num-devices", type=int, metavar="N", help="shard over the first N devices (default: all)")
     run.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first (multi-host)")
-    docs = {"": _field_docs(TrainConfig), "em": _field_docs(em.EMConfig), "ppo": _field_docs(ppo.PPOConfig)}
-    groups = {
-        "": parser.add_argument_group("TrainConfig"),
-        "em": parser.add_argument_group("EMConfig (--em-*)"),
-        "ppo": parser.add_argument_group("PPOConfig (--ppo-*)"),
-    }
+    nested = {f.name: hint for f in dataclasses.fields(TrainConfig)
+              if dataclasses.is_dataclass(hint := typing.get_type_hints(TrainConfig)[f.name])}
+    docs = {"": _field_docs(TrainConfig), **{name: _field_docs(cls) for name, cls in nested.items()}}
+    groups = {"": parser.add_argument_group("TrainConfig")}
+    groups.update({name: parser.add_argument_group(f"{cls.__name__} (--{name}-*)") for name, cls in nested.items()})
     for s in settings():
         if s.path == ("method",) and not with_method:
             continue

@@ -31,7 +31,9 @@ import jax.numpy as jnp
 
 from embrl_jax import buffer as replay
 from embrl_jax import checks, em, ppo
-from embrl_jax.learners import METHODS, ModelLearner, make_learner
+from embrl_jax.dreamer import DreamerConfig
+from embrl_jax.learners import METHODS, TRAINERS, ModelLearner, make_learner
+from embrl_jax.metrics import Metrics
 from embrl_jax.rollout import Execution, explore, run_policy
 from embrl_jax.task import TaskTrajectory
 
@@ -59,8 +61,9 @@ class TrainConfig:
         ``em.prior_steps`` model-learning steps, ``PRIOR_STEPS`` when that is
         0), ``"po-1"``/``"po-2"`` (no learning: the policy trains in
         ``prior_ssm(k)``'s MDP and runs through an EKF on it), ``"tsr"``,
-        ``"or"``, ``"ror"``, or ``"true-model"`` (no learning; the task's true
-        model, an upper reference).
+        ``"or"``, ``"ror"``, ``"dreamerv3"`` (its own loop, ``dreamer``), or
+        ``"true-model"`` (no learning; the task's true model, an upper
+        reference).
       num_outer_steps: outer iterations of Algorithm 1.
       trajectories_per_step: real episodes collected per outer step.
       buffer_capacity: trajectories kept (oldest overwritten).
@@ -83,6 +86,9 @@ class TrainConfig:
         default the README's results were measured with; the two have not
         been compared yet (see the issue notes).
       em: model-learning settings (its ``estimator`` is set from ``method``).
+      dreamer: DreamerV3's settings (method ``"dreamerv3"``); its
+        ``num_outer_steps``, ``trajectories_per_step`` and ``eval_episodes``
+        are this config's, the real-data budget every method shares.
       ppo: PPO settings per outer step (warm-started each time).
     """
 
@@ -109,6 +115,7 @@ class TrainConfig:
     # 20 PPO updates (82k model steps) per outer step, warm-started: 10 outer
     # steps give PPO about as many updates as it needs on the true pendulum.
     ppo: ppo.PPOConfig = dataclasses.field(default_factory=lambda: ppo.PPOConfig(num_updates=20))
+    dreamer: DreamerConfig = dataclasses.field(default_factory=DreamerConfig)
 
     def __post_init__(self):
         checks.choice("TrainConfig.method", self.method, METHODS)
@@ -137,6 +144,8 @@ class TrainConfig:
             )
         if not isinstance(self.em, em.EMConfig):
             raise ValueError(f"TrainConfig.em must be an EMConfig, got {type(self.em).__name__}")
+        if not isinstance(self.dreamer, DreamerConfig):
+            raise ValueError(f"TrainConfig.dreamer must be a DreamerConfig, got {type(self.dreamer).__name__}")
         if not isinstance(self.ppo, ppo.PPOConfig):
             raise ValueError(f"TrainConfig.ppo must be a PPOConfig, got {type(self.ppo).__name__}")
 
@@ -161,18 +170,6 @@ class TrainState(NamedTuple):
     buffer: replay.ReplayBuffer
     key: jax.Array
     outer_step: jax.Array  # () int32
-
-
-class Metrics(NamedTuple):
-    """Per-outer-step scalars (stacked to ``(num_outer_steps,)`` by ``train``)."""
-
-    env_steps: jax.Array  # real environment steps so far
-    eval_return: jax.Array  # mean deterministic return on the true system
-    model_error: jax.Array  # one-step squared error of the learned mean map on the new trajectories' true states
-    estimation_error: jax.Array  # squared error of the executing filter's belief mean vs the true state
-    elbo: jax.Array  # batch-mean ELBO after the last model-learning step (0 for TSR/OR)
-    accept_rate: jax.Array  # mean accepted-update fraction over the outer step's model steps
-    ppo_return: jax.Array  # mean episode return inside the learned model in the last PPO update
 
 
 class Trainer(NamedTuple):
@@ -246,6 +243,8 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
     """
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
+    if config.method in TRAINERS:
+        return Trainer(*TRAINERS[config.method](env, config))
     learner = make_learner(env, config)
     horizon = int(env.horizon)
 

@@ -10,18 +10,36 @@ import pytest
 import envs
 from embrl_jax import em, linalg
 from embrl_jax.filters.kalman import ekf_init, ekf_step
-from embrl_jax.learners import LEARNERS, METHODS, make_learner
+from embrl_jax.dreamer import tiny_config
+from embrl_jax.learners import LEARNERS, METHODS, TRAINERS, make_learner
 from embrl_jax.train import TrainConfig, make_trainer
 from tests.em_learning import dataset
 from tests.test_train import TINY
 
-PAPER_METHODS = ("p-embrl", "ek-embrl", "ek-embrl-1", "ek-embrl-2", "po-1", "po-2", "tsr", "or", "ror")
+PAPER_METHODS = ("p-embrl", "ek-embrl", "ek-embrl-1", "ek-embrl-2", "po-1", "po-2", "tsr", "or", "ror", "dreamerv3")
 PRIOR = ("ek-embrl-1", "ek-embrl-2", "po-1", "po-2")  # need a task with prior models
 FIXED = ("po-1", "po-2", "true-model")  # never learn
 
 
 def test_table_has_the_papers_methods():
-    assert set(PAPER_METHODS) <= set(METHODS) == set(LEARNERS)
+    assert set(PAPER_METHODS) <= set(METHODS) == set(LEARNERS) | set(TRAINERS)
+    assert not set(LEARNERS) & set(TRAINERS)
+
+
+def test_dreamerv3_runs_in_the_shared_loop_contract():
+    """DreamerV3 through make_trainer: the shared budget from TrainConfig, the same Metrics, a checkpointable state."""
+    env = envs.make("pendulum", horizon=10)
+    config = dataclasses.replace(TINY, method="dreamerv3", num_outer_steps=2, dreamer=tiny_config(num_outer_steps=7))
+    trainer = make_trainer(env, config)
+    state, metrics = jax.jit(trainer.train)(jax.random.key(0))
+    assert metrics.eval_return.shape == (config.num_outer_steps,)  # TrainConfig's budget, not the nested 7
+    np.testing.assert_array_equal(metrics.env_steps, [20, 40])  # 2 episodes of 10 steps per outer step
+    assert np.all(np.isfinite(np.asarray(metrics.eval_return)))
+    assert np.all(np.isnan(np.asarray(metrics.model_error)))  # no state-space model
+    returns, _ = jax.jit(lambda k, s: trainer.evaluate(k, s, 3))(jax.random.key(1), state)
+    assert returns.shape == (3,)
+    with pytest.raises(ValueError, match="method 'dreamerv3' acts on observations"):
+        make_trainer(env, dataclasses.replace(config, execution_filter="ekf"))
 
 
 def _env(method):
@@ -36,7 +54,7 @@ def _changed(a, b) -> bool:
 # runs are part of the full suite only (one compilation each).
 @pytest.mark.parametrize(
     "method",
-    [m if m in ("ek-embrl", "tsr", "or") else pytest.param(m, marks=pytest.mark.slow) for m in METHODS if m != "p-embrl"],
+    [m if m in ("ek-embrl", "tsr", "or") else pytest.param(m, marks=pytest.mark.slow) for m in LEARNERS if m != "p-embrl"],
 )
 def test_every_method_runs_and_does_its_part(method):
     env = _env(method)

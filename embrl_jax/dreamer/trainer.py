@@ -39,7 +39,7 @@ from embrl_jax.dreamer import agent as dreamer_agent
 from embrl_jax.dreamer import networks as nets
 from embrl_jax.dreamer.config import DreamerConfig
 from embrl_jax.task import check_task, obs_shape
-from embrl_jax.train import Metrics
+from embrl_jax.metrics import Metrics
 
 
 class Episode(NamedTuple):
@@ -58,6 +58,7 @@ class DreamerState(NamedTuple):
     key: jax.Array
     env_steps: jax.Array  # () int32 real environment steps so far
     updates: jax.Array  # () int32 updates made so far
+    outer_step: jax.Array  # () int32 outer steps taken (the run folders check checkpoints by it)
 
 
 class DreamerTrainer(NamedTuple):
@@ -217,7 +218,7 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
         )
         buffer = replay.buffer_init(example, config.buffer_capacity)
         zero = jnp.zeros((), jnp.int32)
-        return DreamerState(agent, buffer, key_state, zero, zero)
+        return DreamerState(agent, buffer, key_state, zero, zero, zero)
 
     def evaluate(key: jax.Array, state: DreamerState, num_episodes: int) -> tuple[jax.Array, jax.Array]:
         keys = jax.random.split(key, int(num_episodes))
@@ -259,7 +260,7 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
         def _mean(x):
             return jnp.where(count > 0, jnp.sum(jnp.where(done, x, 0.0)) / jnp.maximum(count, 1), jnp.nan)
 
-        new_state = DreamerState(agent, buffer, key, env_steps, state.updates + count)
+        new_state = DreamerState(agent, buffer, key, env_steps, state.updates + count, state.outer_step + 1)
         returns, estimation_error = evaluate(key_eval, new_state, config.eval_episodes)
         nan = jnp.full((), jnp.nan, returns.dtype)
         metrics = Metrics(

@@ -8,6 +8,7 @@ module with a constructor plus one entry here (see ``docs/design.md``).
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 from embrl_jax.filters import online
@@ -77,14 +78,37 @@ LEARNERS: dict[str, Callable] = {
 }
 """Method name -> ``(env, config: TrainConfig) -> ModelLearner``."""
 
-METHODS = tuple(LEARNERS)
+
+def _dreamer(env, config):
+    """DreamerV3 with ``config.dreamer``; the settings every method shares come from ``config``."""
+    from embrl_jax.dreamer import make_dreamer_trainer
+
+    _on_observations(config)
+    shared = dict(
+        num_outer_steps=config.num_outer_steps,
+        trajectories_per_step=config.trajectories_per_step,
+        eval_episodes=config.eval_episodes,
+    )
+    return make_dreamer_trainer(env, dataclasses.replace(config.dreamer, **shared))
+
+
+TRAINERS: dict[str, Callable] = {"dreamerv3": _dreamer}
+"""Methods that bring their own loop: name -> ``(env, config) -> a Trainer-like (init, chunk, train, evaluate)``.
+
+DreamerV3 trains its policy by imagination in its own world model, not by
+PPO in a ``ModelLearner``'s MDP, so it replaces the whole loop; it shares
+the real-data budget (outer steps, episodes per outer step, evaluation
+episodes) and the metrics with the table's methods.
+"""
+
+METHODS = tuple(LEARNERS) + tuple(TRAINERS)
 
 
 def make_learner(env, config) -> ModelLearner:
     """The ``ModelLearner`` of ``config.method`` for ``env``."""
     if config.method not in LEARNERS:
-        raise ValueError(f"unknown method {config.method!r}; known: {METHODS}")
+        raise ValueError(f"method {config.method!r} has no ModelLearner; learner methods: {tuple(LEARNERS)}")
     return LEARNERS[config.method](env, config)
 
 
-__all__ = ["LEARNERS", "METHODS", "LearnInfo", "ModelLearner", "make_learner"]
+__all__ = ["LEARNERS", "METHODS", "TRAINERS", "LearnInfo", "ModelLearner", "make_learner"]

@@ -1,0 +1,23 @@
+"""What every method reports per outer step: ``Metrics`` (also ``embrl_jax.train.Metrics``).
+
+Its own module so that loops other than ``train``'s (DreamerV3's) report the
+same fields without importing the training loop.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+
+
+class Metrics(NamedTuple):
+    """Per-outer-step scalars (stacked to ``(num_outer_steps,)`` by ``train``)."""
+
+    env_steps: jax.Array  # real environment steps so far
+    eval_return: jax.Array  # mean deterministic return on the true system
+    model_error: jax.Array  # one-step squared error of the learned mean map on the new trajectories' true states
+    estimation_error: jax.Array  # squared error of the executing filter's belief mean vs the true state
+    elbo: jax.Array  # batch-mean ELBO after the last model-learning step (0 for methods without one)
+    accept_rate: jax.Array  # mean accepted-update fraction over the outer step's model steps
+    ppo_return: jax.Array  # mean episode return inside the learned model in the last PPO update
