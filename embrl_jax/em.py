@@ -442,15 +442,25 @@ def e_step(
     Returns:
       ``EStepOut``.
     """
-    if config.estimator == "ekf":
-        filt = extended_kalman_filter(filter_ssm, observations, actions)
-        smooth = rts_smoother(filt)
-        filt = GaussianPosterior(filt.means, filt.covs, filt.cross_covs, filt.log_likelihood)
-        h_f, h_s = gaussian_entropy(filt), gaussian_entropy(smooth)
-        elbo_f = gaussian_expected_log_joint(model_ssm, filt, observations, actions) + h_f
-        elbo_s = gaussian_expected_log_joint(model_ssm, smooth, observations, actions) + h_s
-        return _gated_choice(select, smooth, h_s, elbo_s, filt, h_f, elbo_f)
+    return _E_STEPS[config.estimator](
+        key, filter_ssm, model_ssm, observations, actions, config, select, observation_log_prob
+    )
 
+
+def _gaussian_e_step(key, filter_ssm, model_ssm, observations, actions, config, select, observation_log_prob):
+    """EK-EMBRL's E-step: EKF and RTS smoother, closed-form Q and H (§VI-A)."""
+    del key, config, observation_log_prob  # deterministic; Gaussian observation model
+    filt = extended_kalman_filter(filter_ssm, observations, actions)
+    smooth = rts_smoother(filt)
+    filt = GaussianPosterior(filt.means, filt.covs, filt.cross_covs, filt.log_likelihood)
+    h_f, h_s = gaussian_entropy(filt), gaussian_entropy(smooth)
+    elbo_f = gaussian_expected_log_joint(model_ssm, filt, observations, actions) + h_f
+    elbo_s = gaussian_expected_log_joint(model_ssm, smooth, observations, actions) + h_s
+    return _gated_choice(select, smooth, h_s, elbo_s, filt, h_f, elbo_f)
+
+
+def _particle_e_step(key, filter_ssm, model_ssm, observations, actions, config, select, observation_log_prob):
+    """P-EMBRL's E-step: bootstrap PF and backward-simulation (or ancestor) paths, Monte Carlo Q and H (§VI-B)."""
     key_pf, key_trace, key_smooth = jax.random.split(key, 3)
     pf = bootstrap_particle_filter(
         key_pf,
@@ -474,6 +484,9 @@ def e_step(
     h_s = particle_entropy(smooth.trajectories, config.entropy_estimator)
     elbo_s = expected_log_joint(model_ssm, smooth, observations, actions, observation_log_prob) + h_s
     return _gated_choice(select, smooth, h_s, elbo_s, traced, h_f, elbo_f)
+
+
+_E_STEPS = {"ekf": _gaussian_e_step, "pf": _particle_e_step}  # EMConfig.estimator -> E-step
 
 
 # ---------------------------------------------------------------------------
