@@ -21,6 +21,7 @@ def setup():
     return env, train, jax.jit(train.chunk, static_argnums=1)
 
 
+@pytest.mark.slow
 def test_restored_run_continues_exactly(tmp_path, setup):
     _, train, chunk = setup
     state = train.init(jax.random.key(0))

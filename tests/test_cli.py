@@ -270,6 +270,7 @@ def finished(tmp_path_factory, sub_env):
     return out, done
 
 
+@pytest.mark.slow
 def test_run_folder(finished):
     from matplotlib import image
 
@@ -291,6 +292,7 @@ def test_run_folder(finished):
     assert f"{STEPS}/{STEPS} outer steps" in done.stderr and "ETA" in done.stderr
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_same_metrics(finished, tmp_path, sub_env):
     out = tmp_path / "killed"
     command = _command("train", *RUN, "--method", "tsr", "--num-outer-steps", STEPS, "--out", out)
@@ -368,6 +370,7 @@ def damaged(finished, tmp_path_factory, sub_env):
     return cases, before, json.loads(done.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "case, message",
     [
@@ -385,6 +388,7 @@ def test_bad_checkpoints_exit_2_and_change_nothing(damaged, case, message):
     assert _snapshot(cases[case]) == before[case]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["rows_behind", "rows_ahead"])
 def test_resume_reconciles_checkpoints_and_rows(finished, damaged, case):
     cases, _, results = damaged
@@ -394,6 +398,7 @@ def test_resume_reconciles_checkpoints_and_rows(finished, damaged, case):
     assert checkpoint.steps(str(cases[case] / "checkpoints"))[-1] == STEPS
 
 
+@pytest.mark.slow
 def test_eval_reports_every_seed(damaged):
     _, _, results = damaged
     code, out, err = results["eval"]
@@ -407,6 +412,7 @@ def test_eval_reports_every_seed(damaged):
     assert all(-10.0 <= r <= 10.0 for r in returns)  # |reward| <= 1 + ctrl cost over 10 steps
 
 
+@pytest.mark.slow
 def test_plot_redraws_several_runs(finished, damaged, tmp_path, capsys):
     from matplotlib import image
 
@@ -416,6 +422,7 @@ def test_plot_redraws_several_runs(finished, damaged, tmp_path, capsys):
     assert image.imread(str(path)).shape[2] in (3, 4)
 
 
+@pytest.mark.slow
 def test_compare_trains_each_method_and_resumes(tmp_path, sub_env):
     from matplotlib import image
 
@@ -455,6 +462,7 @@ print(json.dumps({"devices": jax.device_count(), "code": code, "layouts": layout
 """
 
 
+@pytest.mark.slow
 def test_seeds_shard_over_devices_with_the_same_metrics(finished, tmp_path, sub_env):
     """8 seeds on 4 (virtual CPU) devices, 2 each, give the metrics of the 8 seeds on one device.
 

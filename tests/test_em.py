@@ -66,6 +66,7 @@ def test_config_validation_names_the_field():
         em.EMConfig(entropy_estimator="plug-in")
 
 
+@pytest.mark.slow
 def test_ek_embrl_identifies_a_linear_gaussian_system():
     env = _env(LINEAR)
     states, batch = _data(0, 64, 50)
@@ -123,6 +124,7 @@ def _gating_run(gate, seed, batch):
 _gating_runs = jax.jit(jax.vmap(_gating_run, in_axes=(None, 0, 0)), static_argnums=0)
 
 
+@pytest.mark.slow
 def test_accepted_updates_never_lower_q():
     # One EM iteration: the posterior (and so its entropy) is fixed, and elbo_after -
     # elbo_before = Q(q, phi_final) - Q(q, phi_0), a chain of accepted updates. A step
@@ -145,6 +147,7 @@ _PLAIN = dict(
 )  # fmt: skip
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("inflation, step", [("offset", 0), ("offset", 3), ("scale", 3)])
 def test_gating_off_is_plain_em(inflation, step):
     env = _env(LINEAR)
@@ -218,6 +221,7 @@ def test_gated_smoothing_prefers_filter_when_smoother_is_worse():
     assert bool(right(obs, act).used_smoothed)
 
 
+@pytest.mark.slow
 def test_model_learning_step_vmaps_over_seeds():
     env = _env(LINEAR)
     _, batch = _data(5, 4, 10)

@@ -3,6 +3,7 @@
 import dataclasses
 
 import jax
+import pytest
 import jax.numpy as jnp
 import numpy as np
 
@@ -14,6 +15,8 @@ from tests.test_em import LINEAR, _data, _env
 ENV = _env(LINEAR)
 _, BATCH = _data(11, 8, 20)
 HORIZON = BATCH.actions.shape[1]
+
+pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m 'not slow') does not
 
 
 def _loss_fn(posterior):

@@ -15,6 +15,8 @@ from tests.test_em import LINEAR, _data, _env
 
 _, BATCH = _data(12, 6, 15)
 
+pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m 'not slow') does not
+
 
 def _known_env():
     env = _env(LINEAR)

@@ -14,6 +14,7 @@ entropy's finite-M bias is negative, so it only helps the bound.
 import dataclasses
 
 import jax
+import pytest
 import jax.numpy as jnp
 import numpy as np
 from scipy import special
@@ -30,6 +31,8 @@ _, BATCH = _data(21, NUM, HORIZON)
 TRUE = reference.to_ssm(LINEAR, jnp.float32)
 MARKOV = em.EMConfig(num_particles=256, num_smoothed=32)
 MARGINAL = dataclasses.replace(MARKOV, entropy_estimator="marginal")
+
+pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m 'not slow') does not
 
 
 def _e_steps(config):

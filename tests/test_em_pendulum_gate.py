@@ -8,6 +8,7 @@ main: ``python -m tests.test_em_pendulum_gate``.
 import sys
 
 import jax
+import pytest
 import jax.numpy as jnp
 import numpy as np
 
@@ -20,6 +21,8 @@ CONFIGS = {
     "markov": em.EMConfig(estimator="pf", entropy_estimator="markov"),
     "marginal": em.EMConfig(estimator="pf", entropy_estimator="marginal"),
 }
+
+pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m 'not slow') does not
 
 
 def _random_policy(key, obs, t):

@@ -26,6 +26,7 @@ def test_table_has_the_papers_methods():
     assert not set(LEARNERS) & set(TRAINERS)
 
 
+@pytest.mark.slow
 def test_dreamerv3_runs_in_the_shared_loop_contract():
     """DreamerV3 through make_trainer: the shared budget from TrainConfig, the same Metrics, a checkpointable state."""
     env = envs.make("pendulum", horizon=10)
@@ -50,11 +51,11 @@ def _changed(a, b) -> bool:
     return any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
-# p-embrl's loop is exercised by tests/test_train.py; the other paper methods'
-# runs are part of the full suite only (one compilation each).
+# p-embrl's loop is exercised by tests/test_train.py (fast tier); the other
+# methods' runs are part of the full suite only (one compilation each).
 @pytest.mark.parametrize(
     "method",
-    [m if m in ("ek-embrl", "tsr", "or") else pytest.param(m, marks=pytest.mark.slow) for m in LEARNERS if m != "p-embrl"],
+    [pytest.param(m, marks=pytest.mark.slow) for m in LEARNERS if m != "p-embrl"],
 )
 def test_every_method_runs_and_does_its_part(method):
     env = _env(method)
@@ -80,6 +81,7 @@ def cartpole():
     return env, dataset(env, 2, 0)
 
 
+@pytest.mark.slow
 def test_ek_embrl_k_first_e_step_uses_the_prior(cartpole):
     env, data = cartpole
     config = dataclasses.replace(TINY, method="ek-embrl-1")
@@ -156,6 +158,7 @@ def test_config_errors(changes, message):
         TrainConfig(**changes)
 
 
+@pytest.mark.slow
 def test_ppo_after_every_model_step_splits_the_updates(monkeypatch):
     """Algorithm 1's placement: model_steps PPO calls of num_updates / model_steps updates each, same total."""
     from embrl_jax import ppo

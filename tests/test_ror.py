@@ -104,6 +104,7 @@ def test_carry_resets_at_each_episode(linear):
     np.testing.assert_allclose(forward.carries.hidden[0, 0], first.hidden, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_learns_a_linear_system_far_better_than_a_constant(linear):
     observations, actions, params = linear
     config = em.EMConfig(em_iterations=1, m_steps=300, hidden=(16,), learning_rate=1e-2)
@@ -173,6 +174,7 @@ def test_online_filter_summary_is_the_mdp_state_along_the_real_history(pendulum)
     assert np.all(np.isfinite(f.summary(gap)))
 
 
+@pytest.mark.slow
 def test_vmapped_seeds_train_with_finite_returns(pendulum):
     env, _, _ = pendulum
     _, metrics = jax.jit(jax.vmap(make_train(env, RTINY)))(jax.random.split(jax.random.key(3), 2))
@@ -183,6 +185,7 @@ def test_vmapped_seeds_train_with_finite_returns(pendulum):
     np.testing.assert_array_equal(metrics.elbo, 0.0)
 
 
+@pytest.mark.slow
 def test_train_state_checkpoints(tmp_path, pendulum):
     env, _, _ = pendulum
     trainer = make_trainer(env, RTINY)
@@ -200,6 +203,7 @@ def _leaves(tree):
     return [np.asarray(raw(x)) for x in jax.tree_util.tree_leaves(tree)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["or", "ror"])
 def test_landmark_observations_are_encoded_for_both_baselines(method):
     env = envs.make("landmark_nav", horizon=5)

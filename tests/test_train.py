@@ -64,6 +64,7 @@ def test_one_compilation_and_determinism(p_embrl):
         assert np.all(np.isfinite(value)), name
 
 
+@pytest.mark.slow
 def test_vmapped_seeds_differ_and_reproduce(env, p_embrl):
     train, (_, single) = p_embrl
     keys = jax.random.split(jax.random.key(3), 2)
@@ -74,6 +75,7 @@ def test_vmapped_seeds_differ_and_reproduce(env, p_embrl):
     np.testing.assert_allclose(batched.model_error[0], first.model_error, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_chunks_continue_the_same_run(env, p_embrl):
     _, (_, whole) = p_embrl
     train = make_trainer(env, TINY)

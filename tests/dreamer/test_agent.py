@@ -1,12 +1,15 @@
 """The loss: which parameters each term trains (the official stop-gradients)."""
 
 import jax
+import pytest
 import jax.numpy as jnp
 import numpy as np
 
 from embrl_jax.dreamer import agent, networks, ops, tiny_config
 
 _WORLD_MODEL = ("enc", "rssm", "dec", "rew", "con")
+
+pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m 'not slow') does not
 
 
 def _batch(rng, batch, length, obs_dim, action_dim):

@@ -14,6 +14,8 @@ from embrl_jax.train import Metrics
 
 _HORIZON = 10
 
+pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m 'not slow') does not
+
 
 @pytest.fixture(scope="module")
 def trained():

@@ -1,6 +1,7 @@
 """The world model learns fully observed pendulum dynamics and rewards."""
 
 import jax
+import pytest
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -24,6 +25,8 @@ _CONFIG = DreamerConfig(
 )
 _STEPS = 300
 _CONTEXT, _OPEN_LOOP = 6, 10
+
+pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m 'not slow') does not
 
 
 def _random_episodes(key, env, num_episodes):
