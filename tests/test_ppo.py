@@ -455,6 +455,7 @@ def _random_policy_return(key, mdp: ModelMDP, num_episodes: int) -> jax.Array:
     return jnp.mean(jax.vmap(_episode)(jax.random.split(key, num_episodes)))
 
 
+@pytest.mark.slow
 def test_ppo_learns_pendulum_balancing_with_warm_start():
     mdp = _pendulum_mdp()
     # The defaults, in two warm-started calls of 30 updates (2 x 123k steps), as EMBRL retrains.

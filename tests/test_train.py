@@ -94,6 +94,7 @@ class _UnencodedLandmarks(LandmarkNav):
     encode_observation = None
 
 
+@pytest.mark.slow
 def test_or_regresses_encoded_landmarks_and_needs_an_encoding():
     env = envs.make("landmark_nav")
     learner = make_learner(env, dataclasses.replace(TINY, method="or"))

@@ -167,6 +167,33 @@ def updates_bound(env_steps_per_outer_step: int, config: DreamerConfig) -> int:
     return max(1, math.ceil(rate - 1e-9))
 
 
+def _scheduled_updates(key, agent, buffer, count: jax.Array, max_updates: int, config: DreamerConfig):
+    """``count`` updates on replayed sequences, as a scan of ``max_updates`` (static) with the rest skipped.
+
+    Returns:
+      ``(agent, infos)``; the skipped updates' infos are NaN.
+    """
+
+    def _update(agent, inputs):
+        """One scheduled update (skipped past ``count``)."""
+        key_j, j = inputs
+        key_sample, key_loss = jax.random.split(key_j)
+
+        def _do(agent):
+            steps = sample_steps(key_sample, buffer, config.batch_size, config.batch_length)
+            return dreamer_agent.update(key_loss, agent, steps, config)
+
+        info_shape = jax.eval_shape(_do, agent)[1]
+
+        def _skip(agent):
+            return agent, jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), info_shape)
+
+        return jax.lax.cond(j < count, _do, _skip, agent)
+
+    inputs = (jax.random.split(key, max_updates), jnp.arange(max_updates))
+    return jax.lax.scan(_update, agent, inputs)
+
+
 def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
     """DreamerV3 on ``env`` as pure, jittable, vmappable functions.
 
@@ -236,25 +263,7 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
         due = jnp.floor(env_steps.astype(jnp.float32) * updates_per_env_step + 1e-4).astype(jnp.int32)
         count = jnp.clip(due - state.updates, 0, max_updates)
 
-        def _update(agent, inputs):
-            """One scheduled update (skipped past ``count``)."""
-            key_j, j = inputs
-            key_sample, key_loss = jax.random.split(key_j)
-
-            def _do(agent):
-                steps = sample_steps(key_sample, buffer, config.batch_size, config.batch_length)
-                return dreamer_agent.update(key_loss, agent, steps, config)
-
-            info_shape = jax.eval_shape(_do, agent)[1]
-
-            def _skip(agent):
-                return agent, jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), info_shape)
-
-            agent, info = jax.lax.cond(j < count, _do, _skip, agent)
-            return agent, info
-
-        inputs = (jax.random.split(key_update, max_updates), jnp.arange(max_updates))
-        agent, infos = jax.lax.scan(_update, state.agent, inputs)
+        agent, infos = _scheduled_updates(key_update, state.agent, buffer, count, max_updates, config)
         done = jnp.arange(max_updates) < count
 
         def _mean(x):

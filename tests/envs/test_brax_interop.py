@@ -52,6 +52,7 @@ def test_task_under_brax_env_api_with_wrappers():
     assert not np.allclose(latents[:, 0], latents[:, 1])
 
 
+@pytest.mark.slow
 def test_inverted_pendulum_as_pomdp_rolls_out():
     task = from_brax("inverted_pendulum", observed=(0, 1), horizon=3)
     assert isinstance(task, POMDP)
@@ -73,6 +74,7 @@ def test_inverted_pendulum_as_pomdp_rolls_out():
     np.testing.assert_array_equal(traj.rewards, (np.abs(traj.states[1:, 1]) <= 0.2).astype(np.float32))
 
 
+@pytest.mark.slow
 def test_reacher_as_pomdp_matches_brax_step_and_reward():
     task = from_brax("reacher", obs_noise=0.05)
     env = task.brax_env
