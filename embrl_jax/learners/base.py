@@ -92,6 +92,31 @@ def filtered(
     return online_filter
 
 
+def state_space_learner(
+    env,
+    em_config: em.EMConfig,
+    execution: Callable[[GaussianSSM], online.OnlineFilter],
+    step: Callable[[jax.Array, em.EMState, TaskTrajectory], tuple[em.EMState, LearnInfo]],
+) -> ModelLearner:
+    """A learner of ``f_phi, Q_phi`` in the task's state space (EMBRL, TSR): everything but its ``step``.
+
+    The policy trains in the learned MDP with the task's reward (or a learned
+    one where the task's is not known) and runs through ``execution`` on the
+    learned model with ``Q_hat``.
+    """
+    reward = state_reward(task_reward(env))
+    return ModelLearner(
+        init=lambda key: em.em_init(key, env, em_config),
+        step=step,
+        reward=reward,
+        mdp=gaussian_mdp(env, env, reward),
+        online_filter=filtered(env, em_config, execution),
+        model_error=state_model_error,
+        policy_dim=int(env.state_dim),
+        estimates_state=True,
+    )
+
+
 def state_model_error(state: em.EMState, data: TaskTrajectory) -> jax.Array:
     """One-step squared error of the learned mean map on the true states of ``data`` ``(B, ...)``."""
     return em.one_step_error(state.dynamics, data.states, data.actions)

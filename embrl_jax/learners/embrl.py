@@ -40,23 +40,10 @@ def learner(
     Returns:
       ``ModelLearner`` over ``em.EMState``.
     """
-    reward = base.state_reward(base.task_reward(env))
-
-    def init(key: jax.Array) -> em.EMState:
-        return em.em_init(key, env, em_config)
 
     def step(key: jax.Array, state: em.EMState, batch: TaskTrajectory):
         data = em.Batch(batch.observations, batch.actions, batch.rewards)
         state, info = em.model_learning_step(key, state, data, env, em_config, prior_ssm=prior_ssm)
         return state, base.info_from_em(info)
 
-    return base.ModelLearner(
-        init=init,
-        step=step,
-        reward=reward,
-        mdp=base.gaussian_mdp(env, env, reward),
-        online_filter=base.filtered(env, em_config, execution),
-        model_error=base.state_model_error,
-        policy_dim=int(env.state_dim),
-        estimates_state=True,
-    )
+    return base.state_space_learner(env, em_config, execution, step)

@@ -46,18 +46,8 @@ def tsr(env, em_config: em.EMConfig, execution: Callable[[GaussianSSM], online.O
       execution: ``ssm -> OnlineFilter``, the filter the policy runs through on
         the learned model (with the inflated ``Q_hat``, as EMBRL's).
     """
-    learn_reward = not env.reward_known
-    reward = base.state_reward(base.task_reward(env))
-    return base.ModelLearner(
-        init=lambda key: em.em_init(key, env, em_config),
-        step=_step(em_config, learn_reward, lambda batch: batch.states),
-        reward=reward,
-        mdp=base.gaussian_mdp(env, env, reward),
-        online_filter=base.filtered(env, em_config, execution),
-        model_error=base.state_model_error,
-        policy_dim=int(env.state_dim),
-        estimates_state=True,
-    )
+    step = _step(em_config, not env.reward_known, lambda batch: batch.states)
+    return base.state_space_learner(env, em_config, execution, step)
 
 
 _ENCODED_MOMENT_SAMPLES = 4096  # Monte Carlo first observations: moments to about 1.5% of a standard deviation
