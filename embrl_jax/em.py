@@ -290,7 +290,7 @@ def _dynamics_optimizer(config: EMConfig) -> optax.GradientTransformation:
     """Clipped Adam, with its own step size for the noise factor ``chol_raw``."""
 
     def labels(params: models.DynamicsParams) -> models.DynamicsParams:
-        return models.DynamicsParams(jax.tree_util.tree_map(lambda _: "net", params.net), "noise")
+        return models.DynamicsParams(jax.tree.map(lambda _: "net", params.net), "noise")
 
     # A known noise gets zero updates: its Cholesky factor stays what em_init set.
     noise = optax.set_to_zero() if config.known_noise else optax.adam(config.noise_learning_rate)
@@ -395,7 +395,7 @@ class EStepOut(NamedTuple):
 
 
 def _select(use_smoothed, smoothed, filtered):
-    return jax.tree_util.tree_map(lambda s, f: jnp.where(use_smoothed, s, f), smoothed, filtered)
+    return jax.tree.map(lambda s, f: jnp.where(use_smoothed, s, f), smoothed, filtered)
 
 
 def _gated_choice(select, smoothed, h_s, elbo_s, filtered, h_f, elbo_f) -> EStepOut:
@@ -501,6 +501,7 @@ class MStepState(NamedTuple):
     step_scale: jax.Array  # () multiplier of the update, halved on each rejection
     running: jax.Array  # () bool, this EM iteration's M-steps continue
     loss: jax.Array  # () -Q(q, phi) per trajectory per time step at the current phi
+    grads: Any = None  # its gradient at phi (None: not computed yet; gated_update computes both)
 
 
 class MStepInfo(NamedTuple):
@@ -539,21 +540,29 @@ def gated_update(
       reference: optional ``()``, see above (None: the Q gate).
       use_reference: ``()`` bool, gate on ``reference`` (else on Q).
 
+    The loss and gradient at the candidate come from one ``value_and_grad``
+    pass and are carried in the state, so the next update starts from them:
+    an accepted update costs one forward-backward pass, not a forward-backward
+    at ``phi`` plus a forward at ``phi'``.
+
     Returns:
       ``(MStepState, MStepInfo)``; a rejected update leaves the parameters and
       optimizer state as they were and stops the loop (``running`` False).
     """
-    loss, grads = jax.value_and_grad(loss_fn)(state.dynamics)
+    if state.grads is None:
+        loss, grads = jax.value_and_grad(loss_fn)(state.dynamics)
+    else:
+        loss, grads = state.loss, state.grads
     updates, opt_state = optimizer.update(grads, state.opt_state, state.dynamics)
-    updates = jax.tree_util.tree_map(lambda u: state.step_scale * u, updates)
+    updates = jax.tree.map(lambda u: state.step_scale * u, updates)
     candidate = _project(optax.apply_updates(state.dynamics, updates), config)
-    new_loss = loss_fn(candidate)
+    new_loss, new_grads = jax.value_and_grad(loss_fn)(candidate)
     improvement = (loss - new_loss) * (horizon + 1)  # Q(q, phi') - Q(q, phi)
     if reference is not None:
         improvement = jnp.where(use_reference, -new_loss * (horizon + 1) - reference, improvement)
     # A non-finite loss at the candidate is rejected even when the gate is off.
     accept = jnp.isfinite(new_loss) & (~gate_on | (improvement >= -config.gate_tolerance))
-    pick = lambda new, old: jax.tree_util.tree_map(lambda x, y: jnp.where(accept, x, y), new, old)
+    pick = lambda new, old: jax.tree.map(lambda x, y: jnp.where(accept, x, y), new, old)
     # Not in the paper: a rejected update halves the step for the next attempt
     # (accepted ones grow it back), so a batch retried later does not repeat
     # the rejected step forever.
@@ -564,6 +573,7 @@ def gated_update(
         step_scale=scale,
         running=accept,
         loss=jnp.where(accept, new_loss, loss),
+        grads=pick(new_grads, grads),
     )
     return new_state, MStepInfo(jnp.asarray(True), accept, improvement)
 
@@ -593,6 +603,9 @@ def gated_m_steps(
     Returns:
       ``(MStepState, MStepInfo)`` with ``(m_steps,)`` info fields.
     """
+    if state.grads is None:  # the scan carries the loss and gradient at the current phi
+        loss, grads = jax.value_and_grad(loss_fn)(state.dynamics)
+        state = state._replace(loss=loss, grads=grads)
     skipped = MStepInfo(jnp.asarray(False), jnp.asarray(False), jnp.zeros((), state.loss.dtype))
     update = functools.partial(
         gated_update, loss_fn=loss_fn, optimizer=optimizer, config=config, gate_on=gate_on, horizon=horizon
@@ -710,7 +723,7 @@ def _run_em_iteration(ctx: _Context, carry: _EMCarry, index: jax.Array, key: jax
         attempted=carry.attempted + jnp.sum(info.attempted.astype(jnp.int32)),
         iterations=carry.iterations + 1,
         elbo_before=jnp.where(index == 0, jnp.mean(out.elbo), carry.elbo_before),
-        elbo_after=_batch_q(m.dynamics, out.posterior, ctx) + entropy,
+        elbo_after=-m.loss * (horizon + 1) + entropy,  # m.loss is -Q at m.dynamics on this posterior
         smoothed=carry.smoothed + jnp.mean(out.used_smoothed.astype(carry.smoothed.dtype)),
         m_loss=m.loss,
         means=_posterior_means(out.posterior),
