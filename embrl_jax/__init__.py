@@ -1,6 +1,6 @@
 """embrl_jax: EMBRL, expectation-maximization model-based RL under partial observability."""
 
-from embrl_jax import buffer, em, linalg, models, ppo, rollout, task, train
+from embrl_jax import buffer, checks, em, learners, linalg, models, ppo, rollout, stats, task, train
 from embrl_jax.elbo import (
     gaussian_entropy,
     gaussian_expected_log_joint,
@@ -32,7 +32,9 @@ from embrl_jax.filters.particle import (
 from embrl_jax.ppo import PPOConfig
 from embrl_jax.ssm import GaussianSSM, Trajectory, log_joint, sample_trajectory
 from embrl_jax.task import POMDP, TaskTrajectory, check_task
-from embrl_jax.train import Metrics, TrainConfig, TrainState, make_train
+from embrl_jax.filters.online import OnlineFilter
+from embrl_jax.learners import LEARNERS, METHODS, ModelLearner
+from embrl_jax.train import Metrics, TrainConfig, Trainer, TrainState, make_train, make_trainer
 
 __version__ = "0.1.0"
 
@@ -45,7 +47,11 @@ __all__ = [
     "GaussianFilterResult",
     "GaussianPosterior",
     "GaussianSSM",
+    "LEARNERS",
+    "METHODS",
     "Metrics",
+    "ModelLearner",
+    "OnlineFilter",
     "POMDP",
     "PPOConfig",
     "ParticleBelief",
@@ -53,11 +59,13 @@ __all__ = [
     "TaskTrajectory",
     "TrainConfig",
     "TrainState",
+    "Trainer",
     "Trajectory",
     "backward_simulation_smoother",
     "bootstrap_particle_filter",
     "buffer",
     "check_task",
+    "checks",
     "ekf_init",
     "ekf_step",
     "em",
@@ -66,8 +74,10 @@ __all__ = [
     "extended_kalman_smoother",
     "gaussian_entropy",
     "gaussian_expected_log_joint",
+    "learners",
     "linalg",
     "make_train",
+    "make_trainer",
     "log_joint",
     "model_learning_step",
     "models",
@@ -81,6 +91,7 @@ __all__ = [
     "rts_smoother",
     "sample_gaussian_posterior",
     "sample_trajectory",
+    "stats",
     "task",
     "trace_ancestors",
     "train",

@@ -3,7 +3,7 @@
 A checkpoint holds every array of a ``TrainState`` (models, policy, optimizer
 states, replay buffer, PRNG key, step counter) in ``DIR/step_<k>/``. PRNG keys
 are stored as their raw key data and rewrapped on restore, so a restored run
-continues bit-for-bit like an uninterrupted one (``train.chunk`` after
+continues bit-for-bit like an uninterrupted one (``Trainer.chunk`` after
 ``restore`` equals the same chunks without the stop).
 
 >>> import tempfile, jax, jax.numpy as jnp
@@ -185,7 +185,7 @@ def restore(directory: str, like, step: int | None = None):
     Args:
       directory: the checkpoint folder.
       like: a pytree with the expected structure, shapes and dtypes (e.g.
-        ``train.init(key)`` for the same task and config).
+        ``Trainer.init(key)`` for the same task and config).
       step: which checkpoint; default the latest.
 
     Returns:
