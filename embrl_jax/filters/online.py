@@ -85,15 +85,21 @@ def particle(
     return OnlineFilter(init=init, step=step, summary=summary)
 
 
-def observations() -> OnlineFilter:
-    """No filter: the belief is the latest observation, and the policy sees it ``(O,)``."""
+def observations(encode: Callable[[jax.Array], jax.Array] | None = None) -> OnlineFilter:
+    """No filter: the belief is the latest observation (or its ``encode``-ing), and the policy sees it.
+
+    Args:
+      encode: optional map of one observation to a fixed-size vector ``(F,)``
+        (e.g. a task's ``encode_observation`` of padded detections).
+    """
+    encode = (lambda observation: observation) if encode is None else encode
 
     def init(key, observation):
         del key
-        return observation
+        return encode(observation)
 
     def step(key, belief, action, observation):
         del key, belief, action
-        return observation
+        return encode(observation)
 
     return OnlineFilter(init=init, step=step, summary=lambda belief: belief)

@@ -78,20 +78,6 @@ def encode_batch(encode: Callable[[jax.Array], jax.Array], observations: jax.Arr
     return jax.vmap(jax.vmap(encode))(observations)
 
 
-def encoded_observations(encode: Callable[[jax.Array], jax.Array]) -> online.OnlineFilter:
-    """No filter: the belief is the latest observation's encoding, and the policy sees it ``(F,)``."""
-
-    def init(key, observation):
-        del key
-        return encode(observation)
-
-    def step(key, belief, action, observation):
-        del key, belief, action
-        return encode(observation)
-
-    return online.OnlineFilter(init=init, step=step, summary=lambda belief: belief)
-
-
 def observation_parts(env) -> SimpleNamespace:
     """The OR model's known parts: its 'state' is the observation, observed through the identity.
 
@@ -177,7 +163,7 @@ def observation_regression(env, em_config: em.EMConfig) -> base.ModelLearner:
         step=_step(em_config, learn_reward, inputs_of),
         reward=reward,
         mdp=base.gaussian_mdp(env, observation_parts(env), reward),
-        online_filter=(lambda state: online.observations()) if flat else (lambda state: encoded_observations(encode)),
+        online_filter=lambda state: online.observations(None if flat else encode),
         model_error=base.state_model_error if is_state else base.no_model_error,
         policy_dim=dim,
         estimates_state=is_state,
