@@ -23,7 +23,8 @@ import typing
 import numpy as np
 import pytest
 
-from embrl_jax import _runs, checkpoint, cli, em, ppo
+from embrl_jax import checkpoint, cli, em, ppo
+from embrl_jax.cli import flags, plans, runs
 from embrl_jax.train import TrainConfig
 from tests.compiling import QUICK_XLA_FLAGS
 from tests.test_train import TINY
@@ -35,12 +36,12 @@ STEPS = 12  # enough outer steps (one ~0.1 s checkpoint each) to kill a run in t
 def tiny_argv(config: TrainConfig = TINY) -> list[str]:
     """Flags that turn the default TrainConfig into ``config`` (method and outer steps left out)."""
     argv = []
-    for s in cli.settings():
+    for s in flags.settings():
         value = config
         for part in s.path:
             value = getattr(value, part)
         if s.path not in (("method",), ("num_outer_steps",), ("em", "estimator")) and value != s.default:
-            argv += [s.flag, _runs.format_value(value)]
+            argv += [s.flag, flags.format_value(value)]
     return argv
 
 
@@ -77,7 +78,7 @@ def _sample(hint, default):
 
 @pytest.mark.parametrize("cls, prefix", [(TrainConfig, ""), (em.EMConfig, "em-"), (ppo.PPOConfig, "ppo-")])
 def test_every_config_field_has_a_typed_flag(cls, prefix):
-    parser = cli._parser()
+    parser = cli.command._parser()
     defaults = {TrainConfig: TrainConfig(), em.EMConfig: TrainConfig().em, ppo.PPOConfig: TrainConfig().ppo}[cls]
     for field in dataclasses.fields(cls):
         hint = typing.get_type_hints(cls)[field.name]
@@ -85,7 +86,7 @@ def test_every_config_field_has_a_typed_flag(cls, prefix):
             continue
         value = _sample(hint, getattr(defaults, field.name))
         flag = "--" + prefix + field.name.replace("_", "-")
-        args = parser.parse_args(["train", flag, _runs.format_value(value)])
+        args = parser.parse_args(["train", flag, flags.format_value(value)])
         parsed = getattr(args, (prefix + field.name).replace("-", "_"))
         assert parsed == value and type(parsed) is type(value), (flag, parsed, value)
 
@@ -93,14 +94,14 @@ def test_every_config_field_has_a_typed_flag(cls, prefix):
 def test_flags_build_the_config_they_name():
     import envs
 
-    args = cli._parser().parse_args(["train", "--method", "ek-embrl", "--outer-steps", "3", *tiny_argv()])
-    run, env, _ = cli._resolve_fresh(args)
+    args = cli.command._parser().parse_args(["train", "--method", "ek-embrl", "--outer-steps", "3", *tiny_argv()])
+    run, env, _ = plans.resolve_fresh(args)
     want = dataclasses.replace(TINY, method="ek-embrl", num_outer_steps=3)
     assert run.config == dataclasses.replace(want, em=want.em_config)
     assert run.config.em.estimator == "ekf" and env == envs.make("pendulum") and run.seeds == 1 and run.seed == 0
-    flags = ["--em-gate-steps", "none", "--em-gate-updates", "false", "--em-hidden", "32,32"]
-    args = cli._parser().parse_args(["train", *flags])
-    config = cli._resolve_fresh(args)[0].config
+    given = ["--em-gate-steps", "none", "--em-gate-updates", "false", "--em-hidden", "32,32"]
+    args = cli.command._parser().parse_args(["train", *given])
+    config = plans.resolve_fresh(args)[0].config
     assert config.em.gate_steps is None and config.em.gate_updates is False and config.em.hidden == (32, 32)
 
 
@@ -203,9 +204,9 @@ def test_resume_refuses_conflicting_settings(tmp_path, capsys, no_compile):
 
     env = envs.make("pendulum", horizon=10)
     config = dataclasses.replace(TINY, method="tsr")
-    run = _runs.Run("pendulum", {"horizon": 10}, _runs.env_constants(env), 2, 3, 1, config)
-    _runs.write_run(str(tmp_path), run)
-    _runs.start_metrics(str(tmp_path / "metrics.csv"))
+    run = runs.Run("pendulum", {"horizon": 10}, runs.env_constants(env), 2, 3, 1, config)
+    runs.write_run(str(tmp_path), run)
+    runs.start_metrics(str(tmp_path / "metrics.csv"))
     before = _snapshot(tmp_path)
     resume = ["train", "--resume", str(tmp_path)]
     _one_line_error(capsys, [*resume, "--seeds", "3"], "--seeds 3 conflicts with the run's config.json (2)")
@@ -280,7 +281,7 @@ def test_run_folder(finished):
     assert config["env"] == "pendulum" and config["env_kwargs"] == {"horizon": 10} and config["method"] == "tsr"
     assert config["seeds"] == 8 and config["seed"] == 3 and config["config"]["em"]["hidden"] == [8, 8]
     assert config["env_constants"]["horizon"] == 10 and config["config"]["ppo"]["num_envs"] == TINY.ppo.num_envs
-    rows = _runs.read_metrics(str(out / "metrics.csv"))
+    rows = runs.read_metrics(str(out / "metrics.csv"))
     steps_and_seeds = [(int(r["outer_step"]), int(r["seed"])) for r in rows]
     assert steps_and_seeds == [(k, s) for k in range(1, STEPS + 1) for s in range(8)]
     assert [int(r["env_steps"]) for r in rows[::8]] == [20 * k for k in range(1, STEPS + 1)]
@@ -305,7 +306,7 @@ def test_killed_run_resumes_to_the_same_metrics(finished, tmp_path, sub_env):
         time.sleep(0.005)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
-    assert len(_runs.read_metrics(str(out / "metrics.csv"))) < 8 * STEPS
+    assert len(runs.read_metrics(str(out / "metrics.csv"))) < 8 * STEPS
     resumed = _embrl(sub_env, "train", "--resume", out)
     assert resumed.returncode == 0, resumed.stderr
     assert _read(out / "metrics.csv") == _read(finished[0] / "metrics.csv")
@@ -353,7 +354,7 @@ def damaged(finished, tmp_path_factory, sub_env):
             os.truncate(os.path.join(dirpath, name), 100)
     config = json.loads(_read(cases["mismatched"] / "config.json"))
     config["config"]["em"]["hidden"] = [16, 16]
-    _runs.write_json(str(cases["mismatched"] / "config.json"), config)
+    runs.write_json(str(cases["mismatched"] / "config.json"), config)
     # A crash between saving the last checkpoint and appending its rows, in the middle of a row:
     lines = _read(cases["rows_behind"] / "metrics.csv").splitlines(keepends=True)
     (cases["rows_behind"] / "metrics.csv").write_text("".join(lines[:-2]) + lines[-2][:9])
@@ -431,7 +432,7 @@ def test_compare_trains_each_method_and_resumes(tmp_path, sub_env):
     assert done.returncode == 0, done.stderr
     assert sorted(os.listdir(out)) == ["compare.json", "curve.png", "or", "tsr"]
     for method in ("tsr", "or"):
-        rows = _runs.read_metrics(str(out / method / "metrics.csv"))
+        rows = runs.read_metrics(str(out / method / "metrics.csv"))
         assert {r["method"] for r in rows} == {method} and len(rows) == 16
     assert json.loads(_read(out / "or" / "config.json"))["config"]["em"]["hidden"] == [8, 8]
     assert image.imread(str(out / "curve.png")).ndim == 3
@@ -481,10 +482,10 @@ def test_seeds_shard_over_devices_with_the_same_metrics(finished, tmp_path, sub_
     report = json.loads(done.stdout.strip().splitlines()[-1])
     assert report["devices"] == 4 and report["code"] == 0
     assert report["layouts"] == [[[4, 2]]] * 3  # steps 0, 1, 2: every leaf over 4 devices, 2 seeds per shard
-    single = _runs.read_metrics(str(finished[0] / "metrics.csv"))[: 2 * 8]
-    sharded = _runs.read_metrics(str(out / "metrics.csv"))
+    single = runs.read_metrics(str(finished[0] / "metrics.csv"))[: 2 * 8]
+    sharded = runs.read_metrics(str(out / "metrics.csv"))
     exact = ["method", "seed", "outer_step", "env_steps"]
     assert [[r[c] for c in exact] for r in sharded] == [[r[c] for c in exact] for r in single]
-    floats = [c for c in _runs.metric_columns() if c not in exact]
+    floats = [c for c in runs.metric_columns() if c not in exact]
     values = lambda rows: [[float(r[c]) for c in floats] for r in rows]
     np.testing.assert_allclose(values(sharded), values(single), rtol=1e-5, atol=1e-7)

@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from embrl_jax import _runs, em, ppo
+from embrl_jax import em, ppo
+from embrl_jax.cli import driver, flags, plots, runs
 from embrl_jax.train import Metrics, TrainConfig
 from tests.test_train import TINY
 
@@ -28,11 +29,11 @@ from tests.test_train import TINY
     ],
 )
 def test_values_parse_by_annotation_and_format_back(text, hint, value):
-    parsed = _runs.parse_value(text, hint)
+    parsed = flags.parse_value(text, hint)
     assert parsed == value and type(parsed) is type(value)
     if isinstance(value, tuple):
         assert all(type(a) is type(b) for a, b in zip(parsed, value))
-    assert _runs.parse_value(_runs.format_value(parsed), hint) == value
+    assert flags.parse_value(flags.format_value(parsed), hint) == value
 
 
 @pytest.mark.parametrize(
@@ -47,7 +48,7 @@ def test_values_parse_by_annotation_and_format_back(text, hint, value):
 )
 def test_bad_values_are_clear_errors(text, hint, message):
     with pytest.raises(ValueError, match=message):
-        _runs.parse_value(text, hint)
+        flags.parse_value(text, hint)
 
 
 def test_config_round_trips_through_json(tmp_path):
@@ -56,25 +57,25 @@ def test_config_round_trips_through_json(tmp_path):
     em_config = dataclasses.replace(TINY.em, gate_steps=None, hidden=(8, 4))
     config = dataclasses.replace(TINY, em=em_config, ppo=dataclasses.replace(TINY.ppo, value_clip_eps=math.inf))
     env = envs.make("lidar_nav", horizon=12, goal=(1.0, -1.0))
-    run = _runs.Run("lidar_nav", {"horizon": 12, "goal": (1.0, -1.0)}, _runs.env_constants(env), 3, 7, 2, config)
-    _runs.write_run(str(tmp_path), run, created="now")
-    back = _runs.read_run(str(tmp_path))
+    run = runs.Run("lidar_nav", {"horizon": 12, "goal": (1.0, -1.0)}, runs.env_constants(env), 3, 7, 2, config)
+    runs.write_run(str(tmp_path), run, created="now")
+    back = runs.read_run(str(tmp_path))
     assert back.config == config and back.seeds == 3 and back.seed == 7 and back.checkpoint_every == 2
-    assert _runs.make_env(back.env, back.env_constants) == env
+    assert runs.make_env(back.env, back.env_constants) == env
 
 
 def test_broken_config_json_is_a_run_error(tmp_path):
-    with pytest.raises(_runs.RunError, match="has no config.json"):
-        _runs.read_run(str(tmp_path))
+    with pytest.raises(runs.RunError, match="has no config.json"):
+        runs.read_run(str(tmp_path))
     (tmp_path / "config.json").write_text("{not json")
-    with pytest.raises(_runs.RunError, match="cannot read"):
-        _runs.read_run(str(tmp_path))
-    run = _runs.Run("pendulum", {}, {}, 1, 0, 1, TrainConfig())
+    with pytest.raises(runs.RunError, match="cannot read"):
+        runs.read_run(str(tmp_path))
+    run = runs.Run("pendulum", {}, {}, 1, 0, 1, TrainConfig())
     data = run.to_json()
     data["config"]["em"]["no_such_setting"] = 1
-    _runs.write_json(str(tmp_path / "config.json"), data)
-    with pytest.raises(_runs.RunError, match=r"config.em has unknown setting\(s\) \['no_such_setting'\]"):
-        _runs.read_run(str(tmp_path))
+    runs.write_json(str(tmp_path / "config.json"), data)
+    with pytest.raises(runs.RunError, match=r"config.em has unknown setting\(s\) \['no_such_setting'\]"):
+        runs.read_run(str(tmp_path))
 
 
 def _metrics(num_seeds, length, offset=0.0):
@@ -87,14 +88,14 @@ def _metrics(num_seeds, length, offset=0.0):
 
 def test_metrics_rows_are_exact_and_step_major(tmp_path):
     path = str(tmp_path / "metrics.csv")
-    _runs.start_metrics(path)
-    _runs.append_metrics(path, _runs.metric_rows("tsr", 1, _metrics(2, 2)))
-    rows = _runs.read_metrics(path)
-    assert list(rows[0]) == _runs.metric_columns()
-    assert _runs.metric_columns()[:5] == ["method", "seed", "outer_step", "env_steps", "eval_return"]
+    runs.start_metrics(path)
+    runs.append_metrics(path, runs.metric_rows("tsr", 1, _metrics(2, 2)))
+    rows = runs.read_metrics(path)
+    assert list(rows[0]) == runs.metric_columns()
+    assert runs.metric_columns()[:5] == ["method", "seed", "outer_step", "env_steps", "eval_return"]
     assert [(r["seed"], r["outer_step"]) for r in rows] == [("0", "1"), ("1", "1"), ("0", "2"), ("1", "2")]
     assert np.float32(rows[1]["eval_return"]) == np.float32(2) / np.float32(3)  # the shortest text reads back exactly
-    assert _runs.complete_through(rows, 2) == 2 and _runs.complete_through(rows, 3) == 0
+    assert runs.complete_through(rows, 2) == 2 and runs.complete_through(rows, 3) == 0
 
 
 def _read(path):
@@ -104,21 +105,21 @@ def _read(path):
 
 def test_torn_and_surplus_rows_are_dropped(tmp_path):
     path = str(tmp_path / "metrics.csv")
-    _runs.start_metrics(path)
-    _runs.append_metrics(path, _runs.metric_rows("tsr", 1, _metrics(2, 3)))
+    runs.start_metrics(path)
+    runs.append_metrics(path, runs.metric_rows("tsr", 1, _metrics(2, 3)))
     whole = _read(path)
     with open(path, "a") as f:
         f.write("tsr,0,4,80,1.")  # a crash in the middle of a row
-    rows = _runs.read_metrics(path)
-    assert len(rows) == 6 and _runs.complete_through(rows, 2) == 3
-    assert _runs.truncate_metrics(path, 3) == 0
+    rows = runs.read_metrics(path)
+    assert len(rows) == 6 and runs.complete_through(rows, 2) == 3
+    assert runs.truncate_metrics(path, 3) == 0
     assert _read(path) == whole
-    assert _runs.truncate_metrics(path, 1) == 4
-    assert [r["outer_step"] for r in _runs.read_metrics(path)] == ["1", "1"]
+    assert runs.truncate_metrics(path, 1) == 4
+    assert [r["outer_step"] for r in runs.read_metrics(path)] == ["1", "1"]
     with open(path, "a") as f:
         f.write("tsr,0,2\n")
-    with pytest.raises(_runs.RunError, match="malformed row: tsr,0,2"):
-        _runs.read_metrics(path)
+    with pytest.raises(runs.RunError, match="malformed row: tsr,0,2"):
+        runs.read_metrics(path)
 
 
 def test_curve_is_a_real_plot(tmp_path):
@@ -127,12 +128,12 @@ def test_curve_is_a_real_plot(tmp_path):
     steps = np.arange(1, 6) * 100.0
     rng = np.random.default_rng(0)
     curves = [
-        _runs.Curve("p-embrl", "pendulum", steps, np.cumsum(rng.normal(1, 1, (4, 5)), axis=1)),
-        _runs.Curve("tsr", "pendulum", steps, np.cumsum(rng.normal(2, 1, (4, 5)), axis=1)),
-        _runs.Curve("or", "pendulum", steps[:1], rng.normal(0, 1, (1, 1))),
+        plots.Curve("p-embrl", "pendulum", steps, np.cumsum(rng.normal(1, 1, (4, 5)), axis=1)),
+        plots.Curve("tsr", "pendulum", steps, np.cumsum(rng.normal(2, 1, (4, 5)), axis=1)),
+        plots.Curve("or", "pendulum", steps[:1], rng.normal(0, 1, (1, 1))),
     ]
     path = str(tmp_path / "curve.png")
-    _runs.plot_curves(curves, path)
+    plots.plot_curves(curves, path)
     pixels = image.imread(path)
     assert pixels.ndim == 3 and pixels.shape[0] > 300 and pixels.shape[1] > 500
     assert len(np.unique(pixels.reshape(-1, pixels.shape[-1]), axis=0)) > 50  # lines, band, text: not one flat colour
@@ -142,7 +143,7 @@ def test_progress_line(capsys):
     import io
 
     stream = io.StringIO()
-    bar = _runs.Progress(10, 0, stream=stream)
+    bar = driver.Progress(10, 0, stream=stream)
     bar.update(5, -12.345)
     bar.update(10, 3.0)
     bar.close()
@@ -156,4 +157,4 @@ def test_em_and_ppo_fields_are_parseable():
         import typing
 
         for name, hint in typing.get_type_hints(cls).items():
-            assert dataclasses.is_dataclass(hint) or _runs.supported(hint), f"{cls.__name__}.{name}: {hint}"
+            assert dataclasses.is_dataclass(hint) or flags.supported(hint), f"{cls.__name__}.{name}: {hint}"
