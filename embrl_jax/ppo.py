@@ -78,7 +78,6 @@ seeds (``jax.vmap`` over ``key`` and ``state``).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any, Callable, NamedTuple, Sequence
 
@@ -91,6 +90,7 @@ import optax
 from jax.typing import ArrayLike
 
 from embrl_jax import checks, linalg
+from embrl_jax.config import PPOConfig
 from embrl_jax.ssm import GaussianSSM
 
 _OBS_CLIP = 10.0  # normalized observations beyond 10 std are outliers; clipping keeps the MLP inputs bounded
@@ -223,86 +223,6 @@ def _check_mdp(mdp: ModelMDP, state_dim: int, action_dim: int) -> None:
     done = jax.eval_shape(mdp.terminal_fn, state)
     if tuple(done.shape) != ():
         raise ValueError(f"mdp.terminal_fn must return a scalar, got shape {tuple(done.shape)}")
-
-
-# ---------------------------------------------------------------------------
-# Configuration
-# ---------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class PPOConfig:
-    """PPO hyperparameters (frozen, hashable, static under jit; validated on construction).
-
-    Defaults are ours, tuned to learn small continuous-control tasks (pendulum
-    balancing with actions in ``[-1, 1]``, horizon ~100) in a few hundred
-    thousand model steps.
-    """
-
-    num_envs: int = 64  # parallel episodes; model steps are cheap, so batch wide for low-variance gradients
-    rollout_length: int = 64  # K steps per rollout; with auto-reset it need not divide the horizon
-    num_updates: int = 100  # rollouts + SGD phases per ppo_train call (409,600 steps at the defaults)
-    num_epochs: int = 4  # passes over each rollout; more overfits the stale advantages
-    num_minibatches: int = 16  # 256-sample minibatches: 64 gradient steps per rollout
-    learning_rate: float = 2e-3  # with few steps per rollout and a decaying rate, 3e-4 learns too slowly
-    anneal_lr: bool = True  # linear decay over each call settles the policy at the end
-    gamma: float = 0.99  # effective horizon ~100 steps, matching the task horizons
-    gae_lambda: float = 0.95  # the usual bias/variance trade-off of GAE
-    clip_eps: float = 0.2  # PPO's trust region on the probability ratio
-    value_clip_eps: float = 10.0  # return units (returns are O(10-100)): 0.2 freezes the critic, 10 stops outlier jumps
-    vf_coef: float = 0.5  # value loss weight; with separate networks it sets the critic's share of the clipped norm
-    ent_coef: float = 0.0  # the learned log-std explores on its own in continuous control
-    max_grad_norm: float = 0.5  # global-norm clip; guards against outlier returns in a learned model
-    hidden_sizes: tuple[int, ...] = (64, 64)  # small tanh MLPs suffice for low-dimensional states
-    init_log_std: float = -0.5  # std ~0.6: explores [-1, 1] actions without saturating the clip
-    normalize_observations: bool = False  # task states are O(1); heavy tails (a spinning pendulum) squash the rest
-    normalize_advantages: bool = True  # per-minibatch standardization makes lr independent of reward scale
-
-    def __post_init__(self):
-        def _float(name, low, high, low_open=False, high_open=False, allow_inf=False):
-            checks.number_in(f"PPOConfig.{name}", getattr(self, name), low, high, low_open, high_open, not allow_inf)
-
-        for name in ("num_envs", "rollout_length", "num_updates", "num_epochs", "num_minibatches"):
-            checks.positive_int(f"PPOConfig.{name}", getattr(self, name))
-        _float("learning_rate", 0.0, math.inf, low_open=True, high_open=True)
-        _float("gamma", 0.0, 1.0)
-        _float("gae_lambda", 0.0, 1.0)
-        _float("clip_eps", 0.0, math.inf, low_open=True, high_open=True)
-        _float("value_clip_eps", 0.0, math.inf, low_open=True, allow_inf=True)  # inf: no value clipping
-        _float("vf_coef", 0.0, math.inf, high_open=True)
-        _float("ent_coef", 0.0, math.inf, high_open=True)
-        _float("max_grad_norm", 0.0, math.inf, low_open=True, high_open=True)
-        _float("init_log_std", -math.inf, math.inf, low_open=True, high_open=True)
-        for name in ("anneal_lr", "normalize_observations", "normalize_advantages"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"PPOConfig.{name} must be a bool, got {getattr(self, name)!r}")
-        sizes = self.hidden_sizes
-        if (
-            not isinstance(sizes, tuple)
-            or not sizes
-            or not all(checks.is_int(s) and s >= 1 for s in sizes)
-        ):
-            raise ValueError(f"PPOConfig.hidden_sizes must be a non-empty tuple of ints >= 1, got {sizes!r}")
-        if self.batch_size % self.num_minibatches:
-            raise ValueError(
-                f"PPOConfig.num_minibatches ({self.num_minibatches}) must divide num_envs * rollout_length "
-                f"= {self.batch_size}"
-            )
-
-    @property
-    def batch_size(self) -> int:
-        """Transitions per rollout, ``num_envs * rollout_length``."""
-        return self.num_envs * self.rollout_length
-
-    @property
-    def minibatch_size(self) -> int:
-        """Transitions per gradient step."""
-        return self.batch_size // self.num_minibatches
-
-    @property
-    def total_steps(self) -> int:
-        """MDP steps taken by one ``ppo_train`` call."""
-        return self.batch_size * self.num_updates
 
 
 # ---------------------------------------------------------------------------

@@ -30,136 +30,12 @@ import jax
 import jax.numpy as jnp
 
 from embrl_jax import buffer as replay
-from embrl_jax import checks, em, ppo
-from embrl_jax.dreamer import DreamerConfig
-from embrl_jax.learners import METHODS, TRAINERS, ModelLearner, make_learner
+from embrl_jax import ppo
+from embrl_jax.config import EXECUTION_FILTERS, POLICY_UPDATES, PRIOR_STEPS, TrainConfig
+from embrl_jax.learners import TRAINERS, ModelLearner, make_learner
 from embrl_jax.metrics import Metrics
 from embrl_jax.rollout import Execution, explore, run_policy
 from embrl_jax.task import TaskTrajectory
-
-
-EXECUTION_FILTERS = ("default", "pf", "ekf")
-POLICY_UPDATES = ("outer_step", "model_step")
-_EKF_METHODS = ("ek-embrl", "ek-embrl-1", "ek-embrl-2")
-_PRIOR_METHODS = ("ek-embrl-1", "ek-embrl-2")
-# Model-learning steps whose first E-step per batch uses the prior model in
-# ek-embrl-k, unless EMConfig.prior_steps says otherwise. Our choice: half of the
-# default run's 50 model-learning steps (10 outer steps of 5), enough for the
-# network to fit the prior's states before its own take over (§V-F: "during the
-# early stages of training").
-PRIOR_STEPS = 25
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """Settings of one EMBRL run. Defaults are our choices, sized for a CPU.
-
-    Attributes:
-      method: a name in ``learners.METHODS``: ``"p-embrl"``, ``"ek-embrl"``,
-        ``"ek-embrl-1"``/``"ek-embrl-2"`` (EK-EMBRL whose first E-step per
-        batch uses the task's ``prior_ssm(k)`` during the first
-        ``em.prior_steps`` model-learning steps, ``PRIOR_STEPS`` when that is
-        0), ``"po-1"``/``"po-2"`` (no learning: the policy trains in
-        ``prior_ssm(k)``'s MDP and runs through an EKF on it), ``"tsr"``,
-        ``"or"``, ``"ror"``, ``"dreamerv3"`` (its own loop, ``dreamer``), or
-        ``"true-model"`` (no learning; the task's true model, an upper
-        reference).
-      num_outer_steps: outer iterations of Algorithm 1.
-      trajectories_per_step: real episodes collected per outer step.
-      buffer_capacity: trajectories kept (oldest overwritten).
-      batch_size: trajectories per model-learning batch.
-      model_steps: model-learning steps per outer step.
-      exploration_cov: variance of the action noise while collecting (the
-        paper's 0.2).
-      eval_episodes: deterministic episodes per evaluation.
-      execution_particles: particles of the online PF that runs the policy.
-      execution_filter: the online filter a state-space method's policy runs
-        through: ``"default"`` (the method's own: a PF for p-embrl, tsr and
-        true-model, an EKF for the EK-EMBRL and PO methods), ``"pf"`` or
-        ``"ekf"`` (the paper runs TSR through an EKF on the cart-pole, Fig.
-        1f). Methods that act on observations (or, ror) take only ``"default"``.
-      policy_updates: where PPO runs: ``"outer_step"`` (one ``ppo_train``
-        call of ``ppo.num_updates`` updates after all model-learning steps of
-        an outer step) or ``"model_step"`` (the paper's Algorithm 1, line 16:
-        after every model-learning step, ``ppo.num_updates / model_steps``
-        updates each, so the total is the same). ``"outer_step"`` is the
-        default the README's results were measured with; the two have not
-        been compared yet (see the issue notes).
-      em: model-learning settings (its ``estimator`` is set from ``method``).
-      dreamer: DreamerV3's settings (method ``"dreamerv3"``); its
-        ``num_outer_steps``, ``trajectories_per_step`` and ``eval_episodes``
-        are this config's, the real-data budget every method shares.
-      ppo: PPO settings per outer step (warm-started each time).
-    """
-
-    method: str = "p-embrl"
-    num_outer_steps: int = 10
-    trajectories_per_step: int = 8
-    buffer_capacity: int = 128
-    batch_size: int = 16
-    model_steps: int = 5
-    exploration_cov: float = 0.2
-    eval_episodes: int = 8
-    execution_particles: int = 256
-    execution_filter: str = "default"
-    policy_updates: str = "outer_step"
-    # EM defaults, except:
-    # - a gate tolerance of 1 nat per trajectory: Adam's steps oscillate by
-    #   about that much near a fit, and a strict gate would reject them and
-    #   stall learning (paper §V-B suggests such a tolerance);
-    # - weight decay 3 on the dynamics network (all methods, so the model class
-    #   and optimizer stay the same): without it EK-EMBRL on diff_drive
-    #   overfits the smoothed states and 2 of 5 seeds never left the random
-    #   policy's return (see EMConfig.weight_decay and the README's results).
-    em: em.EMConfig = dataclasses.field(default_factory=lambda: em.EMConfig(gate_tolerance=1.0, weight_decay=3.0))
-    # 20 PPO updates (82k model steps) per outer step, warm-started: 10 outer
-    # steps give PPO about as many updates as it needs on the true pendulum.
-    ppo: ppo.PPOConfig = dataclasses.field(default_factory=lambda: ppo.PPOConfig(num_updates=20))
-    dreamer: DreamerConfig = dataclasses.field(default_factory=DreamerConfig)
-
-    def __post_init__(self):
-        checks.choice("TrainConfig.method", self.method, METHODS)
-        for name in (
-            "num_outer_steps",
-            "trajectories_per_step",
-            "buffer_capacity",
-            "batch_size",
-            "model_steps",
-            "eval_episodes",
-            "execution_particles",
-        ):
-            checks.positive_int(f"TrainConfig.{name}", getattr(self, name))
-        if self.exploration_cov < 0:
-            raise ValueError(f"TrainConfig.exploration_cov must be >= 0, got {self.exploration_cov!r}")
-        if self.batch_size > self.buffer_capacity:
-            raise ValueError(
-                f"TrainConfig.batch_size ({self.batch_size}) must not exceed buffer_capacity ({self.buffer_capacity})"
-            )
-        checks.choice("TrainConfig.execution_filter", self.execution_filter, EXECUTION_FILTERS)
-        checks.choice("TrainConfig.policy_updates", self.policy_updates, POLICY_UPDATES)
-        if self.policy_updates == "model_step" and self.ppo.num_updates % self.model_steps:
-            raise ValueError(
-                f"TrainConfig.policy_updates='model_step' splits ppo.num_updates ({self.ppo.num_updates}) over "
-                f"model_steps ({self.model_steps}): it must divide evenly"
-            )
-        if not isinstance(self.em, em.EMConfig):
-            raise ValueError(f"TrainConfig.em must be an EMConfig, got {type(self.em).__name__}")
-        if not isinstance(self.dreamer, DreamerConfig):
-            raise ValueError(f"TrainConfig.dreamer must be a DreamerConfig, got {type(self.dreamer).__name__}")
-        if not isinstance(self.ppo, ppo.PPOConfig):
-            raise ValueError(f"TrainConfig.ppo must be a PPOConfig, got {type(self.ppo).__name__}")
-
-        if self.em.prior_steps > 0 and self.method not in _PRIOR_METHODS:
-            raise ValueError(
-                f"EMConfig.prior_steps > 0 needs a method with a prior model {_PRIOR_METHODS}, got {self.method!r}"
-            )
-
-    @property
-    def em_config(self) -> em.EMConfig:
-        """The model-learning settings the method implies: its estimator, and its prior steps."""
-        estimator = "ekf" if self.method in _EKF_METHODS else "pf"
-        prior_steps = self.em.prior_steps or (PRIOR_STEPS if self.method in _PRIOR_METHODS else 0)
-        return dataclasses.replace(self.em, estimator=estimator, prior_steps=prior_steps)
 
 
 class TrainState(NamedTuple):
@@ -309,3 +185,15 @@ def make_train(env, config: TrainConfig) -> Callable[[jax.Array], tuple[TrainSta
       config: settings.
     """
     return make_trainer(env, config).train
+
+
+__all__ = [
+    "EXECUTION_FILTERS",
+    "POLICY_UPDATES",
+    "PRIOR_STEPS",
+    "TrainConfig",
+    "TrainState",
+    "Trainer",
+    "make_train",
+    "make_trainer",
+]

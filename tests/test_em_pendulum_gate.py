@@ -1,6 +1,6 @@
 """Evidence-gated smoothing on pendulum: does the particle E-step pick the posterior the EKF picks?
 
-The test runs a small case. The measurement quoted in ``EMConfig.entropy_estimator``
+The test runs a small case. The measurement quoted in ``experiments/README.md`` (entropy_estimator)
 (32 trajectories of 100 steps, the true model and drifted ones) is this module's
 main: ``python -m tests.test_em_pendulum_gate``.
 """

@@ -158,3 +158,18 @@ def test_em_and_ppo_fields_are_parseable():
 
         for name, hint in typing.get_type_hints(cls).items():
             assert dataclasses.is_dataclass(hint) or flags.supported(hint), f"{cls.__name__}.{name}: {hint}"
+
+
+def test_every_flag_is_documented_in_its_config_docstring():
+    # The flag help comes from the config classes' ``Attributes:`` sections only
+    # (embrl_jax/config.py, DreamerConfig): every field must have an entry there.
+    hints = {f.name: type(getattr(TrainConfig(), f.name)) for f in dataclasses.fields(TrainConfig)}
+    missing = []
+    for s in flags.settings():
+        cls = TrainConfig if len(s.path) == 1 else hints[s.path[0]]
+        text = flags._field_docs(cls).get(s.path[-1], "")
+        if len(text) < 8:
+            missing.append(".".join(s.path))
+    assert not missing, f"settings without a description in their class's Attributes: {missing}"
+    assert flags._field_docs(em.EMConfig)["num_particles"] == "PF particles N"
+    assert flags._field_docs(ppo.PPOConfig)["gamma"] == "discount"

@@ -82,7 +82,7 @@ def _compare_methods(args) -> tuple[str, list[str], list[str]]:
     """The compare folder, its methods and the train flags they share (new, or from compare.json)."""
     import json
 
-    from embrl_jax.train import METHODS
+    from embrl_jax.config import METHODS
 
     if args.resume:
         given = [flag for flag, _, where in plans.given_flags(args, with_method=False) if where != ("num_outer_steps",)]

@@ -145,25 +145,25 @@ def settings() -> list[Setting]:
 
 
 def _field_docs(cls) -> dict[str, str]:
-    """First sentence of each field's description (from the docstring's ``Attributes:`` or an inline comment)."""
-    docs: dict[str, str] = {}
+    """First sentence of each field's entry in the class docstring's ``Attributes:`` section.
+
+    The configs document every field there, one entry per field or per list
+    of fields (``name: text`` or ``a, b: text``, continued on deeper-indented
+    lines); ``tests/test_cli.py`` checks that every flag finds its entry.
+    """
     doc = inspect.getdoc(cls) or ""
+    docs: dict[str, str] = {}
     current: list[str] = []
-    for line in doc.split("Attributes:", 1)[1].splitlines() if "Attributes:" in doc else []:
-        match = re.match(r"^  (\w+(?:, \w+)*): (.*)$", line)
-        if match:
-            current = match.group(1).split(", ")
-            docs.update({n: match.group(2) for n in current})
-        elif line.startswith("    ") and current:
-            docs.update({n: docs[n] + " " + line.strip() for n in current})
-        elif line.strip():
+    for line in doc.split("Attributes:\n", 1)[1].splitlines() if "Attributes:\n" in doc else []:
+        if not line.strip():
             break
-    try:
-        for match in re.finditer(r"^\s+(\w+): [^=\n]+=[^#\n]+#\s*(.+)$", inspect.getsource(cls), re.M):
-            docs.setdefault(match.group(1), match.group(2))
-    except (OSError, TypeError):  # no source (e.g. a frozen install): plain help
-        pass
-    return {k: re.split(r"(?<=\w)[.;:] ", v, maxsplit=1)[0].rstrip(".").replace("``", "") for k, v in docs.items()}
+        if line.startswith("    ") and current:
+            docs.update({name: docs[name] + " " + line.strip() for name in current})
+            continue
+        names, _, text = line.strip().partition(": ")
+        current = names.split(", ")
+        docs.update({name: text for name in current})
+    return {k: re.split(r"(?<=[\w)\"])[.;] ", v, maxsplit=1)[0].rstrip(".").replace("``", "") for k, v in docs.items()}
 
 
 def _typed(hint):

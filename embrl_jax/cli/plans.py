@@ -47,7 +47,8 @@ def _env_kwargs(env_name: str, pairs: list[str] | None) -> dict:
 def resolve_fresh(args):
     """The ``Run``, task and ``Trainer`` that the flags describe (RunError on bad input; nothing compiled)."""
     import envs
-    from embrl_jax.train import METHODS, TrainConfig, make_trainer
+    from embrl_jax.config import METHODS, TrainConfig
+    from embrl_jax.train import make_trainer
 
     env_name = args.env or "pendulum"
     if env_name not in envs.names():

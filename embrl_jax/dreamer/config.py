@@ -113,12 +113,12 @@ class DreamerConfig:
       deter, hidden, stoch, classes, blocks: the RSSM (block-GRU state size,
         hidden width, categorical latents and their classes, GRU blocks).
       units: width of every MLP (encoder, decoder, heads, actor, critic).
-      encoder_layers, decoder_layers, reward_layers, cont_layers,
-        policy_layers, value_layers: MLP depths.
+      encoder_layers, decoder_layers, reward_layers, cont_layers, policy_layers, value_layers: MLP depths.
       bins: twohot bins of the reward head and critic.
       unimix: uniform mixture of the latent categoricals.
       free_nats: the floor of each KL term.
-      scale_*: loss scales.
+      scale_rec, scale_rew, scale_con, scale_dyn, scale_rep, scale_policy, scale_value, scale_repval: loss
+        scales (official: dyn 1, rep 0.1, repval 0.3, the others 1).
       learning_rate, agc, eps, beta1, beta2, warmup: the optimizer.
       imag_length: imagination horizon.
       horizon: the discount is ``1 - 1 / horizon``.

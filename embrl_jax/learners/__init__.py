@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable
 
+from embrl_jax.config import METHODS
 from embrl_jax.filters import online
 from embrl_jax.learners import embrl, fixed_model, regression, ror
 from embrl_jax.learners.base import LearnInfo, ModelLearner
@@ -101,7 +102,8 @@ the real-data budget (outer steps, episodes per outer step, evaluation
 episodes) and the metrics with the table's methods.
 """
 
-METHODS = tuple(LEARNERS) + tuple(TRAINERS)
+if set(LEARNERS) | set(TRAINERS) != set(METHODS) or set(LEARNERS) & set(TRAINERS):
+    raise ImportError(f"the method table {tuple(LEARNERS) + tuple(TRAINERS)} does not match config.METHODS {METHODS}")
 
 
 def make_learner(env, config) -> ModelLearner:
