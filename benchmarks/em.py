@@ -1,6 +1,6 @@
 """Time per EMBRL model-learning step on pendulum, both estimators, and its scaling in N and T.
 
-    python -m benchmarks.em [--repeats 5]
+    python -m benchmarks.em [--repeats 5] [--only ratio]
 
 One model-learning step = ``em_iterations`` E-steps (filter + smoother +
 gated selection on B trajectories) and ``m_steps`` gated M-steps each
@@ -8,11 +8,18 @@ gated selection on B trajectories) and ``m_steps`` gated M-steps each
 trajectories, T = 100, N = 500 particles (M = 32 smoothed trajectories),
 pendulum. Compile time is reported separately; run time is the median of
 repeats of the jitted step.
+
+The first table is the cost of P-EMBRL against TSR's regression step on the
+same batch (B = 16, T = 100, the training run's N = 256 and M = 32, the
+same number of gradient steps), with the M-step using all M smoothed
+trajectories or a subset of ``m_step_samples`` each (``EMConfig``); the
+steps are timed interleaved, so the ratios hold on a loaded machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import jax
 
@@ -22,11 +29,14 @@ from embrl_jax import em
 from embrl_jax.rollout import rollout
 
 
-def _data(env, num, horizon):
+def _rollouts(env, num, horizon):
+    """``num`` random-action episodes of ``horizon`` steps (a ``TaskTrajectory`` with true states)."""
     policy = lambda k, o, t: jax.random.uniform(k, (1,), minval=-1.0, maxval=1.0)
-    data = jax.jit(jax.vmap(lambda k: rollout(k, env, policy, horizon=horizon)))(
-        jax.random.split(jax.random.key(0), num)
-    )
+    return jax.jit(jax.vmap(lambda k: rollout(k, env, policy, horizon=horizon)))(jax.random.split(jax.random.key(0), num))
+
+
+def _data(env, num, horizon):
+    data = _rollouts(env, num, horizon)
     return em.Batch(data.observations, data.actions, data.rewards)
 
 
@@ -42,10 +52,42 @@ def time_step(estimator, num_particles, horizon, repeats, batch_size=16):
     return compile_s, run
 
 
+def ratio_table(repeats: int, samples=(None, 16, 8, 4)) -> None:
+    """P-EMBRL steps (all M, and subsets of the M-step samples) against TSR's regression step, interleaved."""
+    env = envs.make("pendulum")
+    episodes = _rollouts(env, 16, 100)
+    data = em.Batch(episodes.observations, episodes.actions, episodes.rewards)
+    base = em.EMConfig(num_particles=256, gate_tolerance=1.0, weight_decay=3.0)
+    key = jax.random.key(2)
+    fns, compile_times = {}, {}
+    state = em.em_init(jax.random.key(1), env, base)
+    tsr = jax.jit(lambda k, s: em.regression_step(k, s, episodes.states, data.actions, data.rewards, base, False))
+    compile_times["tsr"], compiled = compile_seconds(tsr, key, state)
+    fns["tsr"] = lambda c=compiled: c(key, state)
+    for k in samples:
+        config = dataclasses.replace(base, m_step_samples=k)
+        step = jax.jit(lambda key_, s, c=config: em.model_learning_step(key_, s, data, env, c))
+        name = f"p-embrl, M-step on {config.num_smoothed if k is None else k} of {config.num_smoothed}"
+        compile_times[name], compiled = compile_seconds(step, key, state)
+        fns[name] = lambda c=compiled: c(key, state)
+    medians = interleaved_medians(fns, repeats)
+    print("| step | compile (s) | step (s) | / TSR |")
+    print("|---|---|---|---|")
+    for name, run in medians.items():
+        print(f"| {name} | {compile_times[name]:.1f} | {run:.3f} | {run / medians['tsr']:.1f} |", flush=True)
+    print()
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--only", choices=("ratio", "scaling"), default=None)
     args = parser.parse_args()
+    print(f"machine: {machine()}; B = 16 trajectories, median of {args.repeats} repeats\n")
+    if args.only != "scaling":
+        ratio_table(args.repeats)
+    if args.only == "ratio":
+        return
     rows = [
         ("ek-embrl (EKF + RTS)", "ekf", 500, 100),
         ("p-embrl (BPF + backward simulation)", "pf", 500, 100),
@@ -55,7 +97,6 @@ def main():
         ("p-embrl", "pf", 500, 200),
         ("ek-embrl", "ekf", 500, 200),
     ]
-    print(f"machine: {machine()}; B = 16 trajectories, median of {args.repeats} repeats\n")
     print("| estimator | N | T | compile (s) | step (s) |")
     print("|---|---|---|---|---|")
     for name, estimator, n, t in rows:

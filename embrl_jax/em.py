@@ -322,6 +322,7 @@ def gated_update(
     horizon: int,
     reference: jax.Array | None = None,
     use_reference: jax.Array | bool = True,
+    carry_grads: bool = True,
 ) -> tuple[MStepState, MStepInfo]:
     """One optax step on ``loss_fn``, kept iff the evidence did not fall by more than eps.
 
@@ -340,24 +341,29 @@ def gated_update(
       horizon: T (the loss is per time step: ``T+1`` of them).
       reference: optional ``()``, see above (None: the Q gate).
       use_reference: ``()`` bool, gate on ``reference`` (else on Q).
-
-    The loss and gradient at the candidate come from one ``value_and_grad``
-    pass and are carried in the state, so the next update starts from them:
-    an accepted update costs one forward-backward pass, not a forward-backward
-    at ``phi`` plus a forward at ``phi'``.
+      carry_grads: with True the loss and gradient at the candidate come from
+        one ``value_and_grad`` pass and are carried in the state, so the next
+        update starts from them: an accepted update costs one forward-backward
+        pass, not a forward-backward at ``phi`` plus a forward at ``phi'``.
+        With False (a stochastic ``loss_fn`` drawn anew for each update) the
+        gradient is taken at ``phi`` and the candidate gets a forward pass
+        only, both on this update's draw; nothing is carried.
 
     Returns:
       ``(MStepState, MStepInfo)``; a rejected update leaves the parameters and
       optimizer state as they were and stops the loop (``running`` False).
     """
-    if state.grads is None:
+    if state.grads is None or not carry_grads:
         loss, grads = jax.value_and_grad(loss_fn)(state.dynamics)
     else:
         loss, grads = state.loss, state.grads
     updates, opt_state = optimizer.update(grads, state.opt_state, state.dynamics)
     updates = jax.tree.map(lambda u: state.step_scale * u, updates)
     candidate = _project(optax.apply_updates(state.dynamics, updates), config)
-    new_loss, new_grads = jax.value_and_grad(loss_fn)(candidate)
+    if carry_grads:
+        new_loss, new_grads = jax.value_and_grad(loss_fn)(candidate)
+    else:
+        new_loss, new_grads = loss_fn(candidate), None
     improvement = (loss - new_loss) * (horizon + 1)  # Q(q, phi') - Q(q, phi)
     if reference is not None:
         improvement = jnp.where(use_reference, -new_loss * (horizon + 1) - reference, improvement)
@@ -374,7 +380,7 @@ def gated_update(
         step_scale=scale,
         running=accept,
         loss=jnp.where(accept, new_loss, loss),
-        grads=pick(new_grads, grads),
+        grads=pick(new_grads, grads) if carry_grads else None,
     )
     return new_state, MStepInfo(jnp.asarray(True), accept, improvement)
 
@@ -388,6 +394,7 @@ def gated_m_steps(
     horizon: int,
     reference: jax.Array,
     use_reference: jax.Array,
+    key: jax.Array | None = None,
 ) -> tuple[MStepState, MStepInfo]:
     """Up to ``config.m_steps`` gated updates on one posterior, stopping at the first rejection.
 
@@ -397,28 +404,34 @@ def gated_m_steps(
 
     Args:
       state: ``MStepState`` with ``running`` True.
-      loss_fn, optimizer, config, gate_on, horizon: as for ``gated_update``.
+      loss_fn: ``DynamicsParams -> ()``, or with ``key`` a stochastic loss
+        ``(DynamicsParams, key) -> ()``: each update draws its own key and
+        gates on the same draw (common random numbers).
+      optimizer, config, gate_on, horizon: as for ``gated_update``.
       reference: ``()`` ``F(q_old, phi) - H(q)``.
       use_reference: ``()`` bool.
+      key: PRNG key of the stochastic loss (None: ``loss_fn`` is deterministic).
 
     Returns:
       ``(MStepState, MStepInfo)`` with ``(m_steps,)`` info fields.
     """
-    if state.grads is None:  # the scan carries the loss and gradient at the current phi
+    if key is None and state.grads is None:  # the scan carries the loss and gradient at the current phi
         loss, grads = jax.value_and_grad(loss_fn)(state.dynamics)
         state = state._replace(loss=loss, grads=grads)
     skipped = MStepInfo(jnp.asarray(False), jnp.asarray(False), jnp.zeros((), state.loss.dtype))
-    update = functools.partial(
-        gated_update, loss_fn=loss_fn, optimizer=optimizer, config=config, gate_on=gate_on, horizon=horizon
-    )
+    update = functools.partial(gated_update, optimizer=optimizer, config=config, gate_on=gate_on, horizon=horizon)
+    keys = jax.random.split(jax.random.key(0) if key is None else key, config.m_steps)
 
-    def _m_step(carry: MStepState, index):
+    def _m_step(carry: MStepState, inputs):
         """One gated update (skipped once the iteration has stopped)."""
+        index, key_draw = inputs
         first = jnp.logical_and(use_reference, index == 0)
-        run = functools.partial(update, reference=reference, use_reference=first)
+        draw = loss_fn if key is None else functools.partial(loss_fn, key=key_draw)
+        run = functools.partial(update, loss_fn=draw, reference=reference, use_reference=first,
+                                carry_grads=key is None)
         return jax.lax.cond(carry.running, run, lambda c: (c, skipped), carry)
 
-    return jax.lax.scan(_m_step, state, jnp.arange(config.m_steps))
+    return jax.lax.scan(_m_step, state, (jnp.arange(config.m_steps), keys))
 
 
 # ---------------------------------------------------------------------------
@@ -476,6 +489,34 @@ def _m_loss(dynamics: models.DynamicsParams, posterior, ctx: _Context) -> jax.Ar
     return -_batch_q(_project(dynamics, ctx.config), posterior, ctx) / (ctx.batch.actions.shape[1] + 1)
 
 
+def subsample_posterior(key: jax.Array, posterior: ParticlePosterior, num: int) -> ParticlePosterior:
+    """``num`` of the M smoothed trajectories of each batch trajectory, drawn without replacement.
+
+    Args:
+      key: PRNG key.
+      posterior: ``ParticlePosterior`` with trajectories ``(B, M, T+1, D)``.
+      num: K <= M.
+
+    Returns:
+      ``ParticlePosterior`` with trajectories ``(B, K, T+1, D)``; its Monte Carlo
+      ``Q`` is an unbiased estimate of the full posterior's.
+    """
+    trajectories = posterior.trajectories
+    keys = jax.random.split(key, trajectories.shape[0])
+    pick = lambda k, paths: paths[jax.random.permutation(k, paths.shape[0])[:num]]
+    return ParticlePosterior(jax.vmap(pick)(keys, trajectories))
+
+
+def _stochastic_m_loss(dynamics: models.DynamicsParams, posterior, ctx: _Context, key: jax.Array) -> jax.Array:
+    """``_m_loss`` on ``EMConfig.m_step_samples`` smoothed trajectories per batch trajectory, drawn with ``key``."""
+    return _m_loss(dynamics, subsample_posterior(key, posterior, ctx.config.m_step_samples), ctx)
+
+
+def _subsamples(config: EMConfig) -> bool:
+    """Whether the M-steps draw subsets of the smoothed trajectories (the particle E-step's only)."""
+    return config.estimator == "pf" and config.m_step_samples is not None and config.m_step_samples < config.num_smoothed
+
+
 def _e_step_all(keys: jax.Array, filter_ssm: GaussianSSM, model_ssm: GaussianSSM, ctx: _Context) -> EStepOut:
     """``e_step`` on every trajectory of the batch (keys ``(B,)``)."""
     obs_log_prob = getattr(ctx.env, "observation_log_prob", None)
@@ -505,16 +546,21 @@ def _batch_e_step(key: jax.Array, dynamics: models.DynamicsParams, use_prior: ja
 def _run_em_iteration(ctx: _Context, carry: _EMCarry, index: jax.Array, key: jax.Array) -> _EMCarry:
     """E-step with gated smoothing, then gated M-steps; a rejected first M-step ends the batch."""
     use_prior = jnp.logical_and(index == 0, ctx.step < ctx.config.prior_steps)
-    out = _batch_e_step(key, carry.dynamics, use_prior, ctx)
+    stochastic = _subsamples(ctx.config)
+    key_e, key_m = jax.random.split(key) if stochastic else (key, None)
+    out = _batch_e_step(key_e, carry.dynamics, use_prior, ctx)
     entropy = jnp.mean(out.entropy)
     m0 = MStepState(carry.dynamics, carry.opt_state, carry.step_scale, jnp.asarray(True), carry.m_loss)
-    loss_fn = functools.partial(_m_loss, posterior=out.posterior, ctx=ctx)
+    loss_fn = functools.partial(_stochastic_m_loss if stochastic else _m_loss, posterior=out.posterior, ctx=ctx)
     # The first M-step is gated on F against the previous iteration's F(q, phi)
     # (elbo_after); iteration 0 has none on this batch and is gated on Q.
     horizon = ctx.batch.actions.shape[1]
     m, info = gated_m_steps(
-        m0, loss_fn, ctx.optimizer, ctx.config, ctx.gate_on, horizon, carry.elbo_after - entropy, index > 0
+        m0, loss_fn, ctx.optimizer, ctx.config, ctx.gate_on, horizon, carry.elbo_after - entropy, index > 0,
+        key=key_m,
     )
+    if stochastic:  # F(q, phi) on all M trajectories: the next iteration's reference and the step's ELBO
+        m = m._replace(loss=_m_loss(m.dynamics, out.posterior, ctx))
     return _EMCarry(
         dynamics=m.dynamics,
         opt_state=m.opt_state,

@@ -174,3 +174,24 @@ def test_a_non_finite_candidate_is_rejected_even_ungated():
     new, info = jax.jit(lambda m: em.gated_update(m, loss_fn, optimizer, _BIG_STEP, jnp.asarray(False), HORIZON))(m0)
     assert not bool(info.accepted) and not bool(new.running)
     np.testing.assert_array_equal(new.dynamics.chol_raw, dynamics.chol_raw)
+
+
+def test_stochastic_m_steps_gate_on_the_same_draw():
+    # A stochastic loss whose draw adds an offset of up to 100 nats: were phi and phi'
+    # compared on different draws, the gains would be off by tens of nats and the
+    # gate (eps 0.5) would reject about half the updates. On a common draw the offset
+    # cancels and its gradient is zero, so the stochastic M-steps must retrace the
+    # deterministic ones: same parameters, same gains, all accepted.
+    config = dataclasses.replace(_BIG_STEP, learning_rate=1e-3)
+    dynamics = em.em_init(jax.random.key(5), ENV, config).dynamics
+    optimizer = em._dynamics_optimizer(config)
+    loss_fn = _loss_fn(_posterior(dynamics, config))
+    noisy = lambda d, key: loss_fn(d) + 100.0 * jax.random.uniform(key) / (HORIZON + 1)
+    m0 = em.MStepState(dynamics, optimizer.init(dynamics), jnp.ones(()), jnp.asarray(True), jnp.zeros(()))
+    run = lambda fn, key: em.gated_m_steps(m0, fn, optimizer, config, jnp.asarray(True), HORIZON, jnp.zeros(()),
+                                           False, key=key)
+    (m_det, info_det), (m_sto, info_sto) = jax.jit(lambda: (run(loss_fn, None), run(noisy, jax.random.key(6))))()
+    assert np.all(np.asarray(info_sto.accepted)), "a common draw must cancel the offset"
+    np.testing.assert_allclose(info_sto.improvement, info_det.improvement, rtol=1e-3, atol=1e-3)
+    for got, want in zip(jax.tree.leaves(m_sto.dynamics), jax.tree.leaves(m_det.dynamics)):
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)

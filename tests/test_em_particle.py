@@ -92,3 +92,16 @@ def test_particle_smoother_ancestors_uses_the_traced_paths():
     assert not bool(out.used_smoothed)
     np.testing.assert_allclose(float(out.elbo), float(out.elbo_filtered))
     assert not np.allclose(backward, paths), "the backward smoother's paths differ"
+
+
+def test_subsample_posterior_draws_distinct_paths_of_each_trajectory():
+    paths = jax.random.normal(jax.random.key(7), (3, 8, 5, 2))
+    picked = np.asarray(jax.jit(lambda k: em.subsample_posterior(k, em.ParticlePosterior(paths), 3))(
+        jax.random.key(8)).trajectories)
+    assert picked.shape == (3, 3, 5, 2)
+    for b in range(3):
+        index = [int(np.argmin(np.abs(np.asarray(paths[b]) - p).sum(axis=(1, 2)))) for p in picked[b]]
+        np.testing.assert_array_equal(picked[b], np.asarray(paths[b])[index])  # each is one of row b's paths
+        assert len(set(index)) == 3, "drawn without replacement"
+    with pytest.raises(ValueError, match=r"EMConfig.m_step_samples \(40\) must not exceed num_smoothed \(32\)"):
+        em.EMConfig(m_step_samples=40)
