@@ -68,3 +68,20 @@ def number_in(where: str, value, low: float, high: float, low_open: bool = False
         interval = f"{'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
         raise ValueError(f"{where} must be {kind} in {interval}, got {value!r}")
     return float(value)
+
+
+def optional_positive_number(where: str, value) -> float | None:
+    """``None``, or ``value`` as a ``float``; ``ValueError`` unless it is a finite number ``> 0``.
+
+    >>> optional_positive_number("outlier_threshold", 25)
+    25.0
+    >>> optional_positive_number("outlier_threshold", 0.0)
+    Traceback (most recent call last):
+        ...
+    ValueError: outlier_threshold must be None or a finite number > 0 (a Python float: it is static), got 0.0
+    """
+    if value is None:
+        return None
+    if not (is_number(value) and math.isfinite(float(value)) and float(value) > 0.0):
+        raise ValueError(f"{where} must be None or a finite number > 0 (a Python float: it is static), got {value!r}")
+    return float(value)

@@ -126,6 +126,36 @@ def kalman_reference(model: LinearModel, observations: np.ndarray, actions: np.n
     )
 
 
+def gated_observations(model: LinearModel, observations: np.ndarray, actions: np.ndarray, threshold: float):
+    """The innovation gate in float64: ``(observations with gated rows NaN, gated (T+1,) bool)``.
+
+    A Kalman filter that, at each step, computes ``d^2 = y^T S^{-1} y`` over the
+    observed entries and skips the update (the row becomes missing) when
+    ``d^2 > threshold``; ``kalman_reference`` on the returned observations then
+    gives the gated filter and smoother.
+    """
+    observations = np.array(observations, np.float64)
+    gated = np.zeros(len(observations), bool)
+    m, P = model.m0.copy(), model.P0.copy()
+    for t in range(len(observations)):
+        if t > 0:
+            m = model.A @ m + model.B @ actions[t - 1] + model.c
+            P = model.A @ P @ model.A.T + model.Q
+        idx = np.where(~np.isnan(observations[t]))[0]
+        if not len(idx):
+            continue
+        C = model.C[idx]
+        S = C @ P @ C.T + model.R[np.ix_(idx, idx)]
+        y = observations[t, idx] - (C @ m + model.d[idx])
+        if y @ np.linalg.inv(S) @ y > threshold:
+            gated[t] = True
+            observations[t] = np.nan
+            continue
+        K = P @ C.T @ np.linalg.inv(S)
+        m, P = m + K @ y, P - K @ C @ P
+    return observations, gated
+
+
 def _stacked(model: LinearModel, observations: np.ndarray, actions: np.ndarray):
     """Joint Gaussian of all states and all observed entries, built without recursion.
 

@@ -27,6 +27,27 @@ entries of ``y`` are zeroed and ``R`` is padded with an identity there, which
 gives exactly the update and log-likelihood of the observed sub-vector (a row
 of NaN: prediction only). For a linear-Gaussian model all of this is the exact
 Kalman filter and RTS smoother.
+
+Outlier gate (``outlier_threshold``, off by default: ``None`` runs the
+filter above unchanged). With a threshold ``c``, each update first computes
+the squared Mahalanobis distance of the innovation under the predicted
+observation density ``N(g(m^-), S)``, over the observed entries::
+
+    d^2 = y^T S^{-1} y          (d^2 ~ chi^2_k under the model, k observed entries)
+
+and if ``d^2 > c``, or ``d^2`` is NaN (an ``inf`` entry gives ``inf`` or
+NaN), the observation is *gated*: it is replaced by a row of NaN, so the
+step is prediction only exactly as a missing observation (``m = m^-``,
+``P = P^-``, ``I - K H = I``) and adds nothing to the log-likelihood. ``log_likelihood`` is then the
+density of the observations that passed the gate, ``log p(o_{t not gated} |
+a)``: it jumps where an observation crosses the threshold, and two runs that
+gated different steps score different data. The gate is a hard decision (no
+gradient flows through it). At ``c = 25`` a clean 2-D observation is gated
+with probability ``exp(-12.5) ~ 4e-6`` (chi-square tail) when the filter is
+consistent; the results count the gated steps (``gated``, ``num_gated``). An
+overconfident filter (a misspecified model whose ``S`` is too small) gates
+clean observations too, and while it gates it only predicts, until ``P^-``
+has grown enough to accept an observation again.
 """
 
 from __future__ import annotations
@@ -38,7 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from embrl_jax import linalg
+from embrl_jax import checks, linalg
 from embrl_jax.ssm import (
     GaussianSSM,
     check_ssm,
@@ -59,9 +80,10 @@ class GaussianBelief(NamedTuple):
 class GaussianFilterResult(NamedTuple):
     """Output of ``extended_kalman_filter``.
 
-    The first four fields are the public contract; the last three are the
-    filter's intermediate quantities, kept so the smoother need not recompute
-    them.
+    ``means``, ``covs``, ``cross_covs``, ``log_likelihood`` and ``num_gated``
+    are the public contract; the predictions and Jacobians are the filter's
+    intermediate quantities, kept so the smoother need not recompute them;
+    ``gated`` says which steps the outlier gate treated as missing.
     """
 
     means: jax.Array  # (T+1, D) E[s_t | o_{0:t}]
@@ -71,15 +93,23 @@ class GaussianFilterResult(NamedTuple):
     predicted_means: jax.Array  # (T, D) f(m_t, a_t)
     predicted_covs: jax.Array  # (T, D, D) F_t P_t F_t^T + Q
     transition_jacobians: jax.Array  # (T, D, D) F_t
+    gated: jax.Array  # (T+1,) bool, o_t gated as an outlier (all False without outlier_threshold)
+    num_gated: jax.Array  # () int32, sum of gated
 
 
 class GaussianPosterior(NamedTuple):
-    """Smoothed marginals and lag-one covariances, ``q(s_{0:T})`` as a Gaussian Markov chain."""
+    """Smoothed marginals and lag-one covariances, ``q(s_{0:T})`` as a Gaussian Markov chain.
+
+    ``num_gated`` defaults to 0 for a posterior built from the first four
+    fields alone (e.g. from a filter result: pass its ``num_gated`` to keep
+    the count).
+    """
 
     means: jax.Array  # (T+1, D) E[s_t | o_{0:T}]
     covs: jax.Array  # (T+1, D, D) Cov(s_t | o_{0:T})
     cross_covs: jax.Array  # (T, D, D) Cov(s_{t+1}, s_t | o_{0:T})
-    log_likelihood: jax.Array  # () the filter's log p(o_{0:T} | a)
+    log_likelihood: jax.Array  # () the filter's log p(o_{0:T} | a) (of the observations not gated)
+    num_gated: jax.Array = np.int32(0)  # () int32, observations the filter gated as outliers
 
 
 def linearize(fn, *args):
@@ -95,8 +125,19 @@ def _predict(ssm: GaussianSSM, mean, cov, action):
     return pred_mean, pred_cov, jac
 
 
-def _update(ssm: GaussianSSM, mean, cov, observation):
-    """Update step: returns ``(m, P, log p(o | past), I - K H)``."""
+class _Innovation(NamedTuple):
+    """The predicted observation density at ``m^-``, restricted to the observed entries."""
+
+    innovation: jax.Array  # (O,) y = o - g(m^-), 0 where unobserved
+    jacobian: jax.Array  # (O, D) H, rows of unobserved entries 0
+    obs_cov: jax.Array  # (O, O) R, padded with an identity where unobserved
+    jac_cov: jax.Array  # (O, D) H P^-
+    chol_s: jax.Array  # (O, O) Cholesky factor of S = H P^- H^T + R
+    mask: jax.Array  # (O,) 1.0 where observed
+
+
+def _innovation(ssm: GaussianSSM, mean, cov, observation) -> _Innovation:
+    """The innovation of ``observation`` and its covariance under the prior ``N(mean, cov)``."""
     filled, mask = observation_mask(observation)
     pred_obs, jac = linearize(ssm.observation_fn, mean)
     jac = jac * mask[:, None]
@@ -104,13 +145,34 @@ def _update(ssm: GaussianSSM, mean, cov, observation):
     obs_cov = masked_observation_cov(ssm.observation_cov, mask)
     jac_cov = linalg.mm(jac, cov)
     chol_s = linalg.cholesky(linalg.mm(jac_cov, jac.T) + obs_cov)
-    gain = linalg.cho_solve(chol_s, jac_cov).T  # K = P H^T S^{-1}
+    return _Innovation(innovation, jac, obs_cov, jac_cov, chol_s, mask)
+
+
+def _gate(ssm: GaussianSSM, mean, cov, observation, outlier_threshold: float | None):
+    """The outlier gate: returns ``(observation, gated ())``, the observation a row of NaN where gated."""
+    if outlier_threshold is None:
+        return observation, jnp.asarray(False)
+    inn = _innovation(ssm, mean, cov, observation)
+    distance = jnp.sum(linalg.solve_lower_vec(inn.chol_s, inn.innovation) ** 2)  # y^T S^{-1} y
+    gated = ~(distance <= outlier_threshold)  # NaN (an inf entry) is gated too
+    return jnp.where(gated, jnp.nan, observation), gated
+
+
+def _update(ssm: GaussianSSM, mean, cov, observation, outlier_threshold: float | None = None):
+    """Update step: returns ``(m, P, log p(o | past), I - K H, gated)``."""
+    observation, gated = _gate(ssm, mean, cov, observation, outlier_threshold)
+    inn = _innovation(ssm, mean, cov, observation)
+    gain = linalg.cho_solve(inn.chol_s, inn.jac_cov).T  # K = P H^T S^{-1}
     eye = jnp.eye(mean.shape[-1], dtype=cov.dtype)
-    a = eye - linalg.mm(gain, jac)
-    new_mean = mean + linalg.mv(gain, innovation)
-    new_cov = linalg.symmetrize(linalg.mm(linalg.mm(a, cov), a.T) + linalg.mm(linalg.mm(gain, obs_cov), gain.T))
-    log_lik = linalg.mvn_log_prob(innovation, jnp.zeros_like(innovation), chol_s) - missing_log_norm(mask)
-    return new_mean, new_cov, log_lik, a
+    a = eye - linalg.mm(gain, inn.jacobian)
+    new_mean = mean + linalg.mv(gain, inn.innovation)
+    new_cov = linalg.symmetrize(
+        linalg.mm(linalg.mm(a, cov), a.T) + linalg.mm(linalg.mm(gain, inn.obs_cov), gain.T)
+    )
+    log_lik = linalg.mvn_log_prob(inn.innovation, jnp.zeros_like(inn.innovation), inn.chol_s) - missing_log_norm(
+        inn.mask
+    )
+    return new_mean, new_cov, log_lik, a, gated
 
 
 class _StepOut(NamedTuple):
@@ -120,14 +182,20 @@ class _StepOut(NamedTuple):
     jacobian: jax.Array  # (D, D)
     cross_cov: jax.Array  # (D, D)
     log_lik: jax.Array  # ()
+    gated: jax.Array  # () bool
 
 
-def _ekf_step(ssm: GaussianSSM, belief: GaussianBelief, action, observation) -> _StepOut:
+def _ekf_step(ssm: GaussianSSM, belief: GaussianBelief, action, observation, outlier_threshold=None) -> _StepOut:
     """One predict + update; the single step shared by the online and offline filters."""
     pred_mean, pred_cov, jac = _predict(ssm, belief.mean, belief.cov, action)
-    mean, cov, log_lik, a = _update(ssm, pred_mean, pred_cov, observation)
+    mean, cov, log_lik, a, gated = _update(ssm, pred_mean, pred_cov, observation, outlier_threshold)
     cross = linalg.mm(linalg.mm(a, jac), belief.cov)
-    return _StepOut(GaussianBelief(mean, cov), pred_mean, pred_cov, jac, cross, log_lik)
+    return _StepOut(GaussianBelief(mean, cov), pred_mean, pred_cov, jac, cross, log_lik, gated)
+
+
+def _check_outlier_threshold(outlier_threshold) -> float | None:
+    """``outlier_threshold`` as a ``float`` (or ``None``); ``ValueError`` naming it unless finite and ``> 0``."""
+    return checks.optional_positive_number("outlier_threshold", outlier_threshold)
 
 
 def _common_dtype(ssm: GaussianSSM, *arrays):
@@ -136,45 +204,63 @@ def _common_dtype(ssm: GaussianSSM, *arrays):
 
 def _check_step_shapes(ssm: GaussianSSM, belief: GaussianBelief | None, action, observation) -> None:
     dim = ssm.state_dim
-    if belief is not None:
-        if tuple(np.shape(belief.mean)) != (dim,) or tuple(np.shape(belief.cov)) != (dim, dim):
-            raise ValueError(
-                f"belief must have mean ({dim},) and cov ({dim}, {dim}), got mean "
-                f"{tuple(np.shape(belief.mean))} and cov {tuple(np.shape(belief.cov))}"
-            )
+    if belief is not None and (tuple(np.shape(belief.mean)) != (dim,) or tuple(np.shape(belief.cov)) != (dim, dim)):
+        raise ValueError(
+            f"belief must have mean ({dim},) and cov ({dim}, {dim}), got mean "
+            f"{tuple(np.shape(belief.mean))} and cov {tuple(np.shape(belief.cov))}"
+        )
     if action is not None and len(np.shape(action)) != 1:
         raise ValueError(f"action must have shape (A,), got {tuple(np.shape(action))}")
     if tuple(np.shape(observation)) != (ssm.obs_dim,):
         raise ValueError(f"observation must have shape ({ssm.obs_dim},), got {tuple(np.shape(observation))}")
 
 
-def ekf_init(ssm: GaussianSSM, observation: ArrayLike) -> GaussianBelief:
+def ekf_init(ssm: GaussianSSM, observation: ArrayLike, outlier_threshold: float | None = None) -> GaussianBelief:
     """Belief at ``t = 0``: the prior ``N(mu0, Sigma0)`` updated with ``o_0``.
 
     Args:
       ssm: the model.
       observation: ``(O,)``, NaN entries unobserved.
+      outlier_threshold: ``None`` or the squared Mahalanobis distance of the
+        innovation above which ``o_0`` is treated as missing (module
+        docstring); static.
 
     Returns:
       ``GaussianBelief(mean (D,), cov (D, D))``.
     """
+    outlier_threshold = _check_outlier_threshold(outlier_threshold)
     check_ssm(ssm)
     _check_step_shapes(ssm, None, None, observation)
     dtype = _common_dtype(ssm, observation)
-    mean, cov, _, _ = _update(
-        ssm, jnp.asarray(ssm.init_mean, dtype), jnp.asarray(ssm.init_cov, dtype), jnp.asarray(observation, dtype)
+    mean, cov, _, _, _ = _update(
+        ssm,
+        jnp.asarray(ssm.init_mean, dtype),
+        jnp.asarray(ssm.init_cov, dtype),
+        jnp.asarray(observation, dtype),
+        outlier_threshold,
     )
     return GaussianBelief(mean, cov)
 
 
-def ekf_step(ssm: GaussianSSM, belief: GaussianBelief, action: ArrayLike, observation: ArrayLike) -> GaussianBelief:
+def ekf_step(
+    ssm: GaussianSSM,
+    belief: GaussianBelief,
+    action: ArrayLike,
+    observation: ArrayLike,
+    outlier_threshold: float | None = None,
+) -> GaussianBelief:
     """Advances a belief by one action and one observation (predict, then update).
+
+    The same step as ``extended_kalman_filter``'s; with the same
+    ``outlier_threshold`` the two agree step by step.
 
     Args:
       ssm: the model.
       belief: belief at ``t``.
       action: ``(A,)``, the action ``a_t`` leading to ``s_{t+1}``.
       observation: ``(O,)``, ``o_{t+1}``; NaN entries unobserved.
+      outlier_threshold: ``None`` or the gate's threshold on ``d^2`` (module
+        docstring); static. A gated step returns the prediction.
 
     Returns:
       the belief at ``t + 1``.
@@ -187,43 +273,67 @@ def ekf_step(ssm: GaussianSSM, belief: GaussianBelief, action: ArrayLike, observ
     >>> round(float(b.mean[0]), 3)  # prior N(0, 1), o_0 = 1, a_0 = 1, o_1 = 2
     1.8
     """
+    outlier_threshold = _check_outlier_threshold(outlier_threshold)
     _check_step_shapes(ssm, belief, action, observation)
     dtype = _common_dtype(ssm, belief.mean, observation)
     belief = GaussianBelief(jnp.asarray(belief.mean, dtype), jnp.asarray(belief.cov, dtype))
-    return _ekf_step(ssm, belief, jnp.asarray(action), jnp.asarray(observation, dtype)).belief
+    return _ekf_step(ssm, belief, jnp.asarray(action), jnp.asarray(observation, dtype), outlier_threshold).belief
 
 
-def extended_kalman_filter(ssm: GaussianSSM, observations: ArrayLike, actions: ArrayLike) -> GaussianFilterResult:
+def extended_kalman_filter(
+    ssm: GaussianSSM,
+    observations: ArrayLike,
+    actions: ArrayLike,
+    outlier_threshold: float | None = None,
+) -> GaussianFilterResult:
     """Runs the EKF over a trajectory (one ``lax.scan``).
 
     Args:
       ssm: the model.
       observations: ``(T+1, O)``; NaN entries are unobserved.
       actions: ``(T, A)``.
+      outlier_threshold: ``None`` (the textbook filter) or a positive float:
+        an observation whose innovation has squared Mahalanobis distance
+        ``y^T S^{-1} y`` above it is treated as missing (module docstring);
+        static (e.g. 25.0).
 
     Returns:
       ``GaussianFilterResult`` with filtered ``means (T+1, D)``, ``covs (T+1,
       D, D)``, ``cross_covs (T, D, D) = Cov(s_{t+1}, s_t | o_{0:t+1})``,
-      ``log_likelihood ()`` and the predictions and Jacobians.
+      ``log_likelihood ()`` (of the observations not gated), the predictions
+      and Jacobians, ``gated (T+1,)`` and ``num_gated ()``.
 
     Raises:
-      ValueError: on inconsistent shapes or invalid covariances (at trace time).
+      ValueError: on inconsistent shapes, invalid covariances or an
+        ``outlier_threshold`` that is not ``None`` or a finite number ``> 0``
+        (at trace time).
+
+    >>> import jax.numpy as jnp
+    >>> from embrl_jax import GaussianSSM, extended_kalman_filter
+    >>> ssm = GaussianSSM(lambda s, a: s, lambda s: s, 0.01 * jnp.eye(1), 0.01 * jnp.eye(1),
+    ...                   jnp.zeros(1), jnp.eye(1))
+    >>> glitched = jnp.zeros((6, 1)).at[3].set(100.0)  # 1000 standard deviations off
+    >>> filt = extended_kalman_filter(ssm, glitched, jnp.zeros((5, 1)), outlier_threshold=25.0)
+    >>> int(filt.num_gated), [bool(g) for g in filt.gated]
+    (1, [False, False, False, True, False, False])
     """
+    outlier_threshold = _check_outlier_threshold(outlier_threshold)
     check_trajectory(ssm, observations, actions)
     dtype = _common_dtype(ssm, observations)
     observations = jnp.asarray(observations, dtype)
     actions = jnp.asarray(actions)
-    mean0, cov0, log_lik0, _ = _update(
-        ssm, jnp.asarray(ssm.init_mean, dtype), jnp.asarray(ssm.init_cov, dtype), observations[0]
+    mean0, cov0, log_lik0, _, gated0 = _update(
+        ssm, jnp.asarray(ssm.init_mean, dtype), jnp.asarray(ssm.init_cov, dtype), observations[0], outlier_threshold
     )
 
     def _step(belief, inputs):
         """EKF predict + update for one time step."""
         action, observation = inputs
-        out = _ekf_step(ssm, belief, action, observation)
+        out = _ekf_step(ssm, belief, action, observation, outlier_threshold)
         return out.belief, out
 
     _, outs = jax.lax.scan(_step, GaussianBelief(mean0, cov0), (actions, observations[1:]))
+    gated = jnp.concatenate([gated0[None], outs.gated])
     return GaussianFilterResult(
         means=jnp.concatenate([mean0[None], outs.belief.mean]),
         covs=jnp.concatenate([cov0[None], outs.belief.cov]),
@@ -232,6 +342,8 @@ def extended_kalman_filter(ssm: GaussianSSM, observations: ArrayLike, actions: A
         predicted_means=outs.pred_mean,
         predicted_covs=outs.pred_cov,
         transition_jacobians=outs.jacobian,
+        gated=gated,
+        num_gated=jnp.sum(gated, dtype=jnp.int32),
     )
 
 
@@ -243,7 +355,9 @@ def rts_smoother(filtered: GaussianFilterResult) -> GaussianPosterior:
 
     Returns:
       ``GaussianPosterior`` with smoothed ``means (T+1, D)``, ``covs (T+1, D,
-      D)``, ``cross_covs (T, D, D) = Cov(s_{t+1}, s_t | o_{0:T})``.
+      D)``, ``cross_covs (T, D, D) = Cov(s_{t+1}, s_t | o_{0:T})``, and the
+      filter's ``log_likelihood`` and ``num_gated``. A gated step was
+      prediction only in the filter, so the smoother treats it as missing.
     """
 
     def _step(carry, inputs):
@@ -270,21 +384,30 @@ def rts_smoother(filtered: GaussianFilterResult) -> GaussianPosterior:
         covs=jnp.concatenate([covs, last[1][None]]),
         cross_covs=cross,
         log_likelihood=filtered.log_likelihood,
+        num_gated=filtered.num_gated,
     )
 
 
-def extended_kalman_smoother(ssm: GaussianSSM, observations: ArrayLike, actions: ArrayLike) -> GaussianPosterior:
+def extended_kalman_smoother(
+    ssm: GaussianSSM,
+    observations: ArrayLike,
+    actions: ArrayLike,
+    outlier_threshold: float | None = None,
+) -> GaussianPosterior:
     """Extended Kalman (RTS) smoother: the EKF forward, one backward ``lax.scan``.
 
     Args:
       ssm: the model.
       observations: ``(T+1, O)``; NaN entries are unobserved.
       actions: ``(T, A)``.
+      outlier_threshold: ``None`` or the filter's outlier gate (see
+        ``extended_kalman_filter``); a gated observation is missing for the
+        smoother too.
 
     Returns:
       ``GaussianPosterior`` with ``means (T+1, D)``, ``covs (T+1, D, D)``,
       ``cross_covs (T, D, D) = Cov(s_{t+1}, s_t | o_{0:T})`` and the filter's
-      ``log_likelihood ()``.
+      ``log_likelihood ()`` and ``num_gated ()``.
 
     >>> import jax, jax.numpy as jnp
     >>> from embrl_jax import GaussianSSM, extended_kalman_smoother
@@ -295,7 +418,7 @@ def extended_kalman_smoother(ssm: GaussianSSM, observations: ArrayLike, actions:
     >>> post.means.shape, post.cross_covs.shape
     ((11, 1), (10, 1, 1))
     """
-    return rts_smoother(extended_kalman_filter(ssm, observations, actions))
+    return rts_smoother(extended_kalman_filter(ssm, observations, actions, outlier_threshold))
 
 
 def sample_gaussian_posterior(key: jax.Array, posterior, num_samples: int) -> jax.Array:

@@ -12,7 +12,9 @@ filter name:
 ``ekf(ssm)`` and ``particle(ssm, num_particles, observation_log_prob)`` run on
 a ``GaussianSSM`` (the learned model, or the true one for references);
 ``observations()`` passes the raw observation through (the OR baseline acts
-on what it sees). A belief is any pytree; the filters here use
+on what it sees). ``ekf`` and ``particle`` take the filters'
+``outlier_threshold`` (off by default): a gated observation is treated as
+missing, as by the offline filters. A belief is any pytree; the filters here use
 ``GaussianBelief``, ``ParticleBelief`` and the observation array.
 
 >>> import jax, jax.numpy as jnp
@@ -26,10 +28,12 @@ on what it sees). A belief is any pytree; the filters here use
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 
+from embrl_jax import checks
 from embrl_jax.filters.kalman import ekf_init, ekf_step
 from embrl_jax.filters.particle import particle_moments, pf_init, pf_step
 from embrl_jax.ssm import GaussianSSM
@@ -45,16 +49,24 @@ class OnlineFilter(NamedTuple):
     summary: Callable[[Belief], jax.Array]  # belief -> (X,), the policy's input
 
 
-def ekf(ssm: GaussianSSM) -> OnlineFilter:
-    """The extended Kalman filter on ``ssm``; the policy sees the belief mean ``(D,)``."""
+def ekf(ssm: GaussianSSM, outlier_threshold: float | None = None) -> OnlineFilter:
+    """The extended Kalman filter on ``ssm``; the policy sees the belief mean ``(D,)``.
+
+    Args:
+      ssm: the model the filter runs on.
+      outlier_threshold: ``None`` or the EKF's outlier gate (see
+        ``extended_kalman_filter``): an observation whose innovation has
+        squared Mahalanobis distance above it is treated as missing.
+    """
+    outlier_threshold = checks.optional_positive_number("outlier_threshold", outlier_threshold)
 
     def init(key, observation):
         del key  # deterministic
-        return ekf_init(ssm, observation)
+        return ekf_init(ssm, observation, outlier_threshold=outlier_threshold)
 
     def step(key, belief, action, observation):
         del key
-        return ekf_step(ssm, belief, action, observation)
+        return ekf_step(ssm, belief, action, observation, outlier_threshold=outlier_threshold)
 
     return OnlineFilter(init=init, step=step, summary=lambda belief: belief.mean)
 
@@ -63,6 +75,7 @@ def particle(
     ssm: GaussianSSM,
     num_particles: int,
     observation_log_prob: Callable | None = None,
+    outlier_threshold: float | None = None,
 ) -> OnlineFilter:
     """A bootstrap particle filter on ``ssm`` (resampling every step); the policy sees the weighted mean ``(D,)``.
 
@@ -71,13 +84,20 @@ def particle(
       num_particles: ``N``.
       observation_log_prob: optional custom observation density
         ``(o, s (D,)) -> ()`` (e.g. a task's ``observation_log_prob``).
+      outlier_threshold: ``None`` or the particle filter's outlier gate (see
+        ``bootstrap_particle_filter``); not supported with
+        ``observation_log_prob`` (``ValueError``).
     """
+    outlier_threshold = checks.optional_positive_number("outlier_threshold", outlier_threshold)
+    if outlier_threshold is not None and observation_log_prob is not None:
+        raise ValueError("outlier_threshold is not supported with a custom observation_log_prob")
+    options = {"observation_log_prob": observation_log_prob, "outlier_threshold": outlier_threshold}
 
     def init(key, observation):
-        return pf_init(key, ssm, observation, num_particles, observation_log_prob=observation_log_prob)
+        return pf_init(key, ssm, observation, num_particles, **options)
 
     def step(key, belief, action, observation):
-        return pf_step(key, ssm, belief, action, observation, observation_log_prob=observation_log_prob)
+        return pf_step(key, ssm, belief, action, observation, **options)
 
     def summary(belief):
         return particle_moments(belief.particles[None], belief.log_weights[None])[0][0]

@@ -45,7 +45,38 @@ Degenerate weights (documented behaviour, never NaN):
 
 An observation far in the tail but of finite log-density (an outlier under a
 Gaussian) is not degenerate: the max-subtracted weights stay well defined and
-the increment is the (very negative) log-sum.
+the increment is the (very negative) log-sum; the weights collapse onto the
+particles nearest the outlier.
+
+Outlier gate (``outlier_threshold``, off by default: ``None`` runs the filter
+above unchanged). The particles have no single innovation covariance, so the
+gate is the EKF's test with the particles' moments: the predictive density of
+``o_t`` is the mixture ``sum_i v^i N(g(s_t^i), R)`` (``v`` the weights before
+the update: uniform after a resampling, and ``1 / N`` at ``t = 0``), whose
+mean and covariance are exactly::
+
+    o^ = sum_i v^i g(s_t^i)       S = sum_i v^i (g(s_t^i) - o^)(g(s_t^i) - o^)^T + R
+    d^2 = (o_t - o^)^T S^{-1} (o_t - o^)      (over the observed entries)
+
+and ``o_t`` is gated when ``d^2 > outlier_threshold`` (or ``d^2`` is NaN, e.g.
+an ``inf`` entry): it is replaced by a row of NaN, so the step adds nothing
+(weights as before the update, increment 0), exactly as a missing
+observation. Particles with a non-finite ``g(s^i)`` (weight zero in the update
+anyway) are left out of the moments. For a linear-Gaussian model ``S`` tends
+to the Kalman filter's ``H P^- H^T + R`` as ``N`` grows, so one threshold means
+the same for both filters. The gate needs the Gaussian observation model
+(``ssm.observation_fn``, ``observation_cov``): with a custom
+``observation_log_prob`` it is not supported and raises (a custom density can
+bound its own tail). ``log_likelihood`` is then the estimate of the density of
+the observations that passed the gate.
+
+The gate trusts the cloud's spread. A degenerate cloud (tiny ``Q``, few
+particles) underestimates ``S`` and gates clean observations, and a gated
+step only predicts, so the filter can go on gating until the spread has
+grown: on the occluded cart-pole's true model (``Q = 1e-6 I``, ``R = 1e-4
+I``, 41 steps, threshold 25) ``N = 256`` gated 21 and 32 clean steps on two
+of three keys (its ESS fell to 1-4), ``N = 2048`` none. Check ``num_gated``
+on clean data before relying on the gate with few particles.
 
 Smoothing: ``backward_simulation_smoother`` draws ``s_T ~ w_T`` and then, for
 ``t = T-1..0``, ``s_t = s_t^j`` with ``j ~ w_t^j N(s_{t+1}; f(s_t^j, a_t), Q)``
@@ -64,7 +95,8 @@ same particles.
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -110,6 +142,8 @@ class ParticleFilterResult(NamedTuple):
     log_likelihood_increments: jax.Array  # (T+1,) log p^(o_t | o_{0:t-1})
     ess: jax.Array  # (T+1,) effective sample size of log_weights[t]
     resampled: jax.Array  # (T,) bool, whether the step t -> t+1 resampled
+    gated: jax.Array  # (T+1,) bool, o_t gated as an outlier (all False without outlier_threshold)
+    num_gated: jax.Array  # () int32, sum of gated
 
 
 # ---------------------------------------------------------------------------
@@ -141,6 +175,16 @@ def _check_filter_options(resampling, ess_threshold, observation_log_prob) -> fl
     resampling_lib.check_scheme("resampling", resampling)
     _check_log_prob_arg(observation_log_prob)
     return _check_threshold(ess_threshold)
+
+
+def _check_outlier_threshold(outlier_threshold, observation_log_prob) -> float | None:
+    outlier_threshold = checks.optional_positive_number("outlier_threshold", outlier_threshold)
+    if outlier_threshold is not None and observation_log_prob is not None:
+        raise ValueError(
+            "outlier_threshold needs the Gaussian observation model (ssm.observation_fn, observation_cov); "
+            "it is not supported with a custom observation_log_prob"
+        )
+    return outlier_threshold
 
 
 def _check_log_prob_output(observation_log_prob, dim: int, dtype, observation) -> None:
@@ -198,6 +242,20 @@ def _observation_log_likelihoods(ssm: GaussianSSM, particles, observation, obser
     return log_probs
 
 
+def _gate(ssm: GaussianSSM, particles, prior_log_weights, observation, outlier_threshold: float | None):
+    """The outlier gate (module docstring): returns ``(observation, gated ())``, a row of NaN where gated."""
+    if outlier_threshold is None:
+        return observation, jnp.asarray(False)
+    filled, mask = observation_mask(observation)
+    predicted = jax.vmap(ssm.observation_fn)(particles)  # (N, O)
+    finite = jnp.all(jnp.isfinite(predicted), axis=-1)
+    mean, cov = particle_moments(predicted, jnp.where(finite, prior_log_weights, -jnp.inf))
+    chol = linalg.cholesky(masked_observation_cov(cov + ssm.observation_cov, mask))
+    distance = jnp.sum(linalg.solve_lower_vec(chol, (filled - mean) * mask) ** 2)
+    gated = ~(distance <= outlier_threshold)  # NaN (an inf entry, no finite particle) is gated too
+    return jnp.where(gated, jnp.nan, observation), gated
+
+
 def _reweight(prior_log_weights, log_likelihoods) -> tuple[jax.Array, jax.Array]:
     """Multiplies normalized weights by likelihoods; returns ``(normalized log w, log-likelihood increment)``.
 
@@ -244,34 +302,49 @@ class _StepOut(NamedTuple):
     log_likelihood: jax.Array  # ()
     ess: jax.Array  # ()
     resampled: jax.Array  # ()
+    gated: jax.Array  # ()
 
 
-def _pf_initial(key, ssm: GaussianSSM, observation, num_particles: int, observation_log_prob) -> _StepOut:
+def _pf_initial(
+    key, ssm: GaussianSSM, observation, num_particles: int, observation_log_prob, outlier_threshold=None
+) -> _StepOut:
     """Prior draw and first update at ``t = 0``."""
     dtype = ssm.init_mean.dtype
     chol_0 = linalg.cholesky(ssm.init_cov)
     noise = jax.random.normal(key, (num_particles, ssm.state_dim), dtype)
     particles = ssm.init_mean[None, :] + linalg.mm(noise, chol_0.T)
+    prior_log_weights = resampling_lib.uniform_log_weights(num_particles, dtype)
+    observation, gated = _gate(ssm, particles, prior_log_weights, observation, outlier_threshold)
     log_lik = _observation_log_likelihoods(ssm, particles, observation, observation_log_prob)
-    log_weights, increment = _reweight(resampling_lib.uniform_log_weights(num_particles, dtype), log_lik)
+    log_weights, increment = _reweight(prior_log_weights, log_lik)
     return _StepOut(
         ParticleBelief(particles, log_weights),
         jnp.arange(num_particles, dtype=jnp.int32),
         increment,
         resampling_lib.effective_sample_size(log_weights),
         jnp.asarray(False),
+        gated,
     )
 
 
 def _pf_step(
-    key, ssm: GaussianSSM, belief: ParticleBelief, action, observation, scheme, ess_threshold, observation_log_prob
+    key,
+    ssm: GaussianSSM,
+    belief: ParticleBelief,
+    action,
+    observation,
+    scheme,
+    ess_threshold,
+    observation_log_prob,
+    outlier_threshold=None,
 ) -> _StepOut:
-    """Resample, propagate, reweight: the single step shared by the online and offline filters."""
+    """Resample, propagate, gate, reweight: the single step shared by the online and offline filters."""
     key_resample, key_propagate = jax.random.split(key)
     ancestors, prior_log_weights, resampled = _select_ancestors(
         key_resample, belief.log_weights, scheme, ess_threshold
     )
     particles = _propagate(key_propagate, ssm, belief.particles[ancestors], action)
+    observation, gated = _gate(ssm, particles, prior_log_weights, observation, outlier_threshold)
     log_lik = _observation_log_likelihoods(ssm, particles, observation, observation_log_prob)
     log_weights, increment = _reweight(prior_log_weights, log_lik)
     return _StepOut(
@@ -280,6 +353,7 @@ def _pf_step(
         increment,
         resampling_lib.effective_sample_size(log_weights),
         resampled,
+        gated,
     )
 
 
@@ -301,6 +375,7 @@ def bootstrap_particle_filter(
     resampling: str = "systematic",
     ess_threshold: float = 1.0,
     observation_log_prob: ObservationLogProb | None = None,
+    outlier_threshold: float | None = None,
 ) -> ParticleFilterResult:
     """Runs a bootstrap particle filter over a trajectory (one ``lax.scan``).
 
@@ -321,17 +396,24 @@ def bootstrap_particle_filter(
         ``0.0`` never (sequential importance sampling).
       observation_log_prob: optional ``(state (D,), observation) -> ()``
         replacing the Gaussian observation density.
+      outlier_threshold: ``None`` (no gate) or a positive float, static: an
+        observation whose squared Mahalanobis distance from the particles'
+        predicted observation mean, under their predicted covariance plus
+        ``R``, exceeds it is treated as missing (module docstring). Not
+        supported with ``observation_log_prob``.
 
     Returns:
       ``ParticleFilterResult`` with ``particles (T+1, N, D)``, normalized
       ``log_weights (T+1, N)``, ``ancestors (T, N)``, ``log_likelihood ()``,
-      ``log_likelihood_increments (T+1,)``, ``ess (T+1,)`` and
-      ``resampled (T,)``.
+      ``log_likelihood_increments (T+1,)``, ``ess (T+1,)``,
+      ``resampled (T,)``, ``gated (T+1,)`` and ``num_gated ()``.
 
     Raises:
       ValueError: naming the argument, on inconsistent shapes, an invalid
-        covariance, ``num_particles < 1``, an unknown ``resampling`` or an
-        ``ess_threshold`` outside ``[0, 1]`` (all at trace time).
+        covariance, ``num_particles < 1``, an unknown ``resampling``, an
+        ``ess_threshold`` outside ``[0, 1]``, or an ``outlier_threshold``
+        that is not ``None`` or a finite number ``> 0`` or comes with
+        ``observation_log_prob`` (all at trace time).
 
     >>> import jax, jax.numpy as jnp
     >>> from embrl_jax import GaussianSSM, bootstrap_particle_filter
@@ -344,6 +426,7 @@ def bootstrap_particle_filter(
     """
     num_particles = _check_positive_int("num_particles", num_particles)
     ess_threshold = _check_filter_options(resampling, ess_threshold, observation_log_prob)
+    outlier_threshold = _check_outlier_threshold(outlier_threshold, observation_log_prob)
     custom = observation_log_prob is not None
     check_trajectory(ssm, observations, actions, check_observation=not custom)
     dtype = _filter_dtype(ssm, observations, custom)
@@ -354,17 +437,19 @@ def bootstrap_particle_filter(
         _check_log_prob_output(observation_log_prob, ssm.state_dim, dtype, observations[0])
 
     key_init, key_steps = jax.random.split(key)
-    first = _pf_initial(key_init, ssm, observations[0], num_particles, observation_log_prob)
+    first = _pf_initial(key_init, ssm, observations[0], num_particles, observation_log_prob, outlier_threshold)
     step_keys = jax.random.split(key_steps, actions.shape[0])
+    options = (resampling, ess_threshold, observation_log_prob, outlier_threshold)
 
     def _step(belief: ParticleBelief, inputs):
         """Advances the weighted particles from t to t+1."""
         key_t, action, observation = inputs
-        out = _pf_step(key_t, ssm, belief, action, observation, resampling, ess_threshold, observation_log_prob)
+        out = _pf_step(key_t, ssm, belief, action, observation, *options)
         return out.belief, out
 
     _, outs = jax.lax.scan(_step, first.belief, (step_keys, actions, observations[1:]))
     increments = jnp.concatenate([first.log_likelihood[None], outs.log_likelihood])
+    gated = jnp.concatenate([first.gated[None], outs.gated])
     return ParticleFilterResult(
         particles=jnp.concatenate([first.belief.particles[None], outs.belief.particles]),
         log_weights=jnp.concatenate([first.belief.log_weights[None], outs.belief.log_weights]),
@@ -373,6 +458,8 @@ def bootstrap_particle_filter(
         log_likelihood_increments=increments,
         ess=jnp.concatenate([first.ess[None], outs.ess]),
         resampled=outs.resampled,
+        gated=gated,
+        num_gated=jnp.sum(gated, dtype=jnp.int32),
     )
 
 
@@ -401,6 +488,7 @@ def pf_init(
     observation: ArrayLike,
     num_particles: int,
     observation_log_prob: ObservationLogProb | None = None,
+    outlier_threshold: float | None = None,
 ) -> ParticleBelief:
     """Belief at ``t = 0``: ``N`` prior draws weighted by ``p(o_0 | s)``.
 
@@ -414,12 +502,16 @@ def pf_init(
         ``observation_log_prob``).
       num_particles: ``N`` (static).
       observation_log_prob: optional custom observation log-density.
+      outlier_threshold: ``None`` or the outlier gate's threshold (see
+        ``bootstrap_particle_filter``); a gated ``o_0`` leaves the prior
+        draws uniformly weighted.
 
     Returns:
       ``ParticleBelief(particles (N, D), log_weights (N,))``.
     """
     num_particles = _check_positive_int("num_particles", num_particles)
     _check_log_prob_arg(observation_log_prob)
+    outlier_threshold = _check_outlier_threshold(outlier_threshold, observation_log_prob)
     custom = observation_log_prob is not None
     check_ssm(ssm, check_observation=not custom)
     _check_observation(ssm, observation, custom)
@@ -428,7 +520,7 @@ def pf_init(
     observation = jnp.asarray(observation, dtype) if not custom else jnp.asarray(observation)
     if custom:
         _check_log_prob_output(observation_log_prob, ssm.state_dim, dtype, observation)
-    return _pf_initial(key, ssm, observation, num_particles, observation_log_prob).belief
+    return _pf_initial(key, ssm, observation, num_particles, observation_log_prob, outlier_threshold).belief
 
 
 def pf_step(
@@ -440,12 +532,14 @@ def pf_step(
     resampling: str = "systematic",
     ess_threshold: float = 1.0,
     observation_log_prob: ObservationLogProb | None = None,
+    outlier_threshold: float | None = None,
 ) -> ParticleBelief:
     """Advances a particle belief by one action and one observation.
 
     The same step as ``bootstrap_particle_filter``'s (resample if the ESS is
-    below ``ess_threshold * N``, propagate through the transition, reweight by
-    the observation density); with the filter's per-step keys the two agree.
+    below ``ess_threshold * N``, propagate through the transition, gate an
+    outlier if asked, reweight by the observation density); with the filter's
+    per-step keys and options the two agree.
 
     Args:
       key: PRNG key.
@@ -457,6 +551,9 @@ def pf_step(
       resampling: resampling scheme name.
       ess_threshold: static, in ``[0, 1]`` (see ``bootstrap_particle_filter``).
       observation_log_prob: optional custom observation log-density.
+      outlier_threshold: ``None`` or the outlier gate's threshold (see
+        ``bootstrap_particle_filter``); a gated step only resamples and
+        propagates.
 
     Returns:
       the belief at ``t + 1``.
@@ -472,6 +569,7 @@ def pf_step(
     ((100, 1), (100,))
     """
     ess_threshold = _check_filter_options(resampling, ess_threshold, observation_log_prob)
+    outlier_threshold = _check_outlier_threshold(outlier_threshold, observation_log_prob)
     custom = observation_log_prob is not None
     if len(np.shape(action)) != 1:
         raise ValueError(f"action must have shape (A,), got {tuple(np.shape(action))}")
@@ -484,7 +582,8 @@ def pf_step(
     if custom:
         _check_log_prob_output(observation_log_prob, ssm.state_dim, dtype, observation)
     belief = ParticleBelief(jnp.asarray(belief.particles, dtype), jnp.asarray(belief.log_weights, dtype))
-    out = _pf_step(key, ssm, belief, jnp.asarray(action), observation, resampling, ess_threshold, observation_log_prob)
+    options = (resampling, ess_threshold, observation_log_prob, outlier_threshold)
+    out = _pf_step(key, ssm, belief, jnp.asarray(action), observation, *options)
     return out.belief
 
 
