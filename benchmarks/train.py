@@ -19,6 +19,7 @@ import jax
 import envs
 from benchmarks.timing import block, compile_seconds, interleaved_medians, machine
 from embrl_jax import em, models, ppo
+from embrl_jax.mdp import mdp_from_ssm
 from embrl_jax.rollout import random_rollouts
 from embrl_jax.train import TrainConfig, make_train
 
@@ -33,7 +34,7 @@ def time_run(env, config, seeds, repeats):
 def ppo_throughput(env, config, repeats):
     model = em.em_init(jax.random.key(1), env, config.em_config)
     ssm = models.dynamics_ssm(model.dynamics, env)
-    mdp = ppo.mdp_from_ssm(ssm, env.reward, env.horizon, env.action_low, env.action_high)
+    mdp = mdp_from_ssm(ssm, env.reward, env.horizon, env.action_low, env.action_high)
     state = ppo.ppo_init(jax.random.key(2), config.ppo, env.state_dim, env.action_dim)
     step = jax.jit(lambda k, s: ppo.ppo_train(k, s, mdp, config.ppo))
     key = jax.random.key(3)
@@ -61,7 +62,7 @@ def part_scaling(env, config, seeds, repeats):
 
     def ppo_call(key):
         model = em.em_init(key, env, em_config)
-        mdp = ppo.mdp_from_ssm(models.dynamics_ssm(model.dynamics, env), env.reward, env.horizon, env.action_low, env.action_high)
+        mdp = mdp_from_ssm(models.dynamics_ssm(model.dynamics, env), env.reward, env.horizon, env.action_low, env.action_high)
         return ppo.ppo_train(jax.random.fold_in(key, 1), ppo.ppo_init(key, config.ppo, env.state_dim, env.action_dim), mdp, config.ppo)
 
     out = {}

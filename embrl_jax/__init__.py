@@ -1,6 +1,6 @@
 """embrl_jax: EMBRL, expectation-maximization model-based RL under partial observability."""
 
-from embrl_jax import buffer, checks, em, learners, linalg, models, ppo, rollout, stats, task, train
+from embrl_jax import buffer, checks, em, learners, linalg, mdp, models, ppo, rollout, stats, task, train
 from embrl_jax.elbo import (
     gaussian_entropy,
     gaussian_expected_log_joint,
@@ -79,6 +79,7 @@ __all__ = [
     "make_train",
     "make_trainer",
     "log_joint",
+    "mdp",
     "model_learning_step",
     "models",
     "particle_entropy",

@@ -1,4 +1,4 @@
-"""Learned models (flax.linen): residual dynamics with Cholesky noise, reward model.
+"""Networks (flax.linen): learned dynamics and reward, ROR's LSTM, PPO's policy and value networks.
 
 The learned transition (paper §V-D) is ``s' = s + net_phi(s, a) + v``,
 ``v ~ N(0, Q_phi)``, with ``Q_phi = L L^T`` and ``L`` lower triangular with a
@@ -12,17 +12,31 @@ tasks, small enough for CPU training; the output layer starts at zero so the
 initial model is the identity map ``s' = s`` (a neutral start for the first
 E-step, where a random residual would drag the filter away from the data);
 ``Q_phi`` starts at ``init_noise * I`` (``EMConfig.init_noise``).
+
+PPO's networks (``embrl_jax.ppo``; the paper publishes no PPO details):
+separate policy and value MLPs with ``tanh`` hidden layers (default 2 x 64),
+orthogonal initialization (``orthogonal_init``; gain sqrt 2 on hidden
+layers, 0.01 on the policy mean head so the initial policy is nearly
+centered, 1 on the value head) and zero biases. The policy is a diagonal
+Gaussian (``action_distribution``, ``distrax``) with a state-dependent mean
+and a state-independent log standard deviation. The architecture is read
+back from the parameter shapes (``policy_net``, ``value_net``,
+``input_dim``), so code that holds only the parameters needs no config.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, NamedTuple, Sequence
 
+import distrax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from embrl_jax.ssm import GaussianSSM
+
+Params = Any  # a flax parameter pytree
 
 
 class ResidualMLP(nn.Module):
@@ -320,3 +334,119 @@ def recurrent_pass(
     _, (carries, consumed, means) = jax.lax.scan(_step, (carry0, first), (actions, observations[1:]))
     carries = jax.tree_util.tree_map(lambda x0, xs: jnp.concatenate([x0[None], xs]), carry0, carries)
     return RecurrentPass(carries, jnp.concatenate([first[None], consumed]), means)
+
+
+# ---------------------------------------------------------------------------
+# PPO's policy and value networks (embrl_jax.ppo trains them).
+
+
+def orthogonal_init(scale: float = 1.0):
+    """Orthogonal initializer for 2-D kernels, by Gram-Schmidt instead of LAPACK QR.
+
+    Draws the same normal ``(max(n, m), min(n, m))`` matrix as
+    ``flax.linen.initializers.orthogonal`` and returns the ``Q`` of its QR
+    decomposition with a positive diagonal ``R`` (what flax returns after its
+    sign correction), transposed when the kernel is wide, times ``scale``.
+    Classical Gram-Schmidt with one re-orthogonalization pass, in plain jnp:
+    flax's version calls LAPACK's ``orgqr``, whose batched kernel (the seeds
+    of a vmapped ``train``) splits its batch over XLA's intra-op thread pool
+    and waits for the parts; two such kernels running at once on a 2-core CPU
+    held both pool threads and the run never finished.
+
+    >>> import jax, jax.numpy as jnp
+    >>> w = orthogonal_init(2.0)(jax.random.key(0), (3, 5))
+    >>> bool(jnp.allclose(w @ w.T, 4.0 * jnp.eye(3), atol=1e-5))
+    True
+    """
+
+    def init(key: jax.Array, shape, dtype=jnp.float32) -> jax.Array:
+        if len(shape) != 2:
+            raise ValueError(f"orthogonal_init needs a 2-D kernel shape, got {shape}")
+        rows, cols = shape
+        tall = (rows, cols) if rows >= cols else (cols, rows)
+        a = jax.random.normal(key, tall, dtype)
+
+        def _column(q, j):
+            """Orthonormalizes column j against the columns already in q (zeros beyond j)."""
+            v = a[:, j]
+            for _ in range(2):
+                v = v - q @ (q.T @ v)
+            return q.at[:, j].set(v / jnp.linalg.norm(v)), None
+
+        q, _ = jax.lax.scan(_column, jnp.zeros(tall, dtype), jnp.arange(tall[1]))
+        q = q if rows >= cols else q.T
+        return scale * q
+
+    return init
+
+
+def _dense(features: int, scale: float, name: str) -> nn.Dense:
+    return nn.Dense(features, kernel_init=orthogonal_init(scale), bias_init=nn.initializers.zeros, name=name)
+
+
+class GaussianPolicy(nn.Module):
+    """Diagonal Gaussian policy: ``tanh`` MLP mean, state-independent log-std.
+
+    ``__call__(observation (..., D)) -> (mean (..., A), log_std (A,))``.
+    """
+
+    action_dim: int
+    hidden_sizes: Sequence[int] = (64, 64)
+    init_log_std: float = 0.0
+
+    @nn.compact
+    def __call__(self, observation: jax.Array) -> tuple[jax.Array, jax.Array]:
+        x = observation
+        for i, size in enumerate(self.hidden_sizes):
+            x = jnp.tanh(_dense(size, math.sqrt(2.0), f"hidden_{i}")(x))
+        mean = _dense(self.action_dim, 0.01, "mean")(x)
+        log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,))
+        return mean, log_std
+
+
+class ValueNetwork(nn.Module):
+    """State-value function: ``tanh`` MLP, ``__call__(observation (..., D)) -> (...)``."""
+
+    hidden_sizes: Sequence[int] = (64, 64)
+
+    @nn.compact
+    def __call__(self, observation: jax.Array) -> jax.Array:
+        x = observation
+        for i, size in enumerate(self.hidden_sizes):
+            x = jnp.tanh(_dense(size, math.sqrt(2.0), f"hidden_{i}")(x))
+        return _dense(1, 1.0, "value")(x)[..., 0]
+
+
+def _hidden_sizes(params: Params) -> tuple[int, ...]:
+    """The hidden widths of a policy or value network, read off its ``hidden_i`` kernels."""
+    layers = params["params"]
+    count = sum(1 for name in layers if name.startswith("hidden_"))
+    return tuple(int(layers[f"hidden_{i}"]["kernel"].shape[1]) for i in range(count))
+
+
+def policy_net(policy_params: Params) -> GaussianPolicy:
+    """The ``GaussianPolicy`` whose parameters these are (architecture read from the shapes)."""
+    action_dim = int(policy_params["params"]["mean"]["kernel"].shape[1])
+    return GaussianPolicy(action_dim=action_dim, hidden_sizes=_hidden_sizes(policy_params))
+
+
+def value_net(value_params: Params) -> ValueNetwork:
+    """The ``ValueNetwork`` whose parameters these are (architecture read from the shapes)."""
+    return ValueNetwork(hidden_sizes=_hidden_sizes(value_params))
+
+
+def input_dim(params: Params) -> int:
+    """``D``, the size of the observation a policy or value network reads."""
+    return int(params["params"]["hidden_0"]["kernel"].shape[0])
+
+
+def action_distribution(mean: jax.Array, log_std: jax.Array) -> distrax.MultivariateNormalDiag:
+    """The policy's diagonal Gaussian over ``u`` from ``mean (..., A)`` and ``log_std (A,)``."""
+    # Broadcast explicitly: the (A,) log-std meets a (..., A) mean under rank-promotion="raise".
+    return distrax.MultivariateNormalDiag(mean, jnp.exp(jnp.broadcast_to(log_std, mean.shape)))
+
+
+def policy_distribution(policy_params: Params, observation: jax.Array) -> distrax.MultivariateNormalDiag:
+    """``pi(. | observation (..., D))`` of the ``GaussianPolicy`` with these parameters."""
+    mean, log_std = policy_net(policy_params).apply(policy_params, observation)
+    return action_distribution(mean, log_std)

@@ -2,8 +2,9 @@
 
 EMBRL trains its policy with PPO (Schulman et al., 2017) in the learned MDP
 ``s_0 ~ N(mu0, Sigma0)``, ``s' ~ N(s + net_phi(s, a), Q_phi)``. This module
-only sees an MDP as pure functions (``ModelMDP``), so the same code trains in
-a learned model, in a true-state simulator, or in a test's toy system.
+only sees an MDP as pure functions (``ModelMDP``, in ``embrl_jax.mdp``), so
+the same code trains in a learned model, in a true-state simulator, or in a
+test's toy system. The policy and value networks are in ``embrl_jax.models``.
 
 The algorithm, per update (``ppo_train`` runs ``num_updates`` of them as one
 ``lax.scan``)::
@@ -28,19 +29,18 @@ Choices (ours; the paper publishes no PPO details):
   it reached: that step's reward gains ``gamma V(s_{t+1})`` and ``d_t = 1``
   stops GAE from crossing into the next episode. Environments restart at every
   ``ppo_train`` call (the model changes between EMBRL's calls anyway).
-* **Actions.** The policy is a diagonal Gaussian (``distrax``) with a
-  state-dependent mean and a state-independent log standard deviation, in the
+* **Actions.** The policy is a diagonal Gaussian (``distrax``,
+  ``models.GaussianPolicy``) with a state-dependent mean and a state-independent log standard deviation, in the
   MDP's action units. A sampled action ``u`` is *clipped* to ``[action_low,
   action_high]`` before it reaches ``step_fn`` and ``reward_fn``; the
   log-probability and the entropy are those of the unclipped ``u``. This is
   consistent: the policy is a distribution over ``u`` and the clip belongs to
   the environment, so the likelihood-ratio gradient is exact (no tanh Jacobian
   to correct). The deterministic action is the clipped mean.
-* **Networks.** Separate policy and value MLPs with ``tanh`` hidden layers
-  (default 2 x 64), orthogonal initialization (``orthogonal_init``; gain sqrt 2 on hidden layers,
-  0.01 on the policy mean head so the initial policy is nearly centered, 1 on
-  the value head) and zero biases. The architecture is read back from the
-  parameter shapes, so ``policy_action`` and ``evaluate`` need no config.
+* **Networks.** Separate policy and value MLPs (``models.GaussianPolicy``,
+  ``models.ValueNetwork``; sizes and initialization in ``embrl_jax.models``).
+  The architecture is read back from the parameter shapes, so
+  ``policy_action`` and ``evaluate`` need no config.
 * **Observations.** The policy sees the MDP state. With
   ``normalize_observations`` the state is standardized by running mean and
   variance (``RunningStats``) and clipped to ``+-10``. A rollout and the SGD on
@@ -60,281 +60,64 @@ Choices (ours; the paper publishes no PPO details):
   linearly over one ``ppo_train`` call (``anneal_lr``), a schedule that
   restarts with every warm-started call.
 
-Learned MDPs. ``ModelMDP`` holds callables, so, like ``GaussianSSM``, it
-travels into jitted code by closure, not as a jit argument. A learned model
-builds it *inside* the jitted function from its parameter pytree::
+A ``ModelMDP`` holds callables: it travels into jitted code by closure, and
+a learned model builds it inside the jitted function (``embrl_jax.mdp`` shows
+how). Library functions never call ``jax.jit``; ``ppo_train`` is pure and
+contains no Python control flow on traced values, so it jits end to end and
+vmaps over seeds (``jax.vmap`` over ``key`` and ``state``).
 
-    def train_policy(key, model_params, ppo_state):
-        ssm = make_ssm(model_params)            # GaussianSSM of f_phi, Q_phi, mu0, Sigma0
-        mdp = mdp_from_ssm(ssm, reward_fn, horizon, low, high)
-        return ppo_train(key, ppo_state, mdp, config)
-
-    jax.jit(train_policy)(key, model_params, ppo_state)
-
-Library functions never call ``jax.jit``; ``ppo_train`` is pure and contains
-no Python control flow on traced values, so it jits end to end and vmaps over
-seeds (``jax.vmap`` over ``key`` and ``state``).
+``PPOConfig`` (defined in ``embrl_jax.config``) and ``orthogonal_init``
+(``embrl_jax.models``) are re-exported here, where the package's users have
+reached them.
 """
 
 from __future__ import annotations
 
-import math
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import NamedTuple
 
-import distrax
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.typing import ArrayLike
 
-from embrl_jax import checks, linalg
+from embrl_jax import checks, models
 from embrl_jax.config import PPOConfig
-from embrl_jax.ssm import GaussianSSM
+from embrl_jax.mdp import EnvState, ModelMDP, check_mdp, clip_action, env_reset
+from embrl_jax.models import orthogonal_init
+
+__all__ = [
+    "LossInfo",
+    "PPOConfig",
+    "PPOInfo",
+    "PPOParams",
+    "PPOState",
+    "RunningStats",
+    "Transition",
+    "UpdateBatch",
+    "collect_rollout",
+    "episode_returns",
+    "evaluate",
+    "gae",
+    "normalize_observation",
+    "orthogonal_init",
+    "policy_action",
+    "policy_loss",
+    "ppo_init",
+    "ppo_loss",
+    "ppo_train",
+    "ppo_update",
+    "running_stats_init",
+    "running_stats_update",
+    "value_loss",
+]
 
 _OBS_CLIP = 10.0  # normalized observations beyond 10 std are outliers; clipping keeps the MLP inputs bounded
 _VAR_EPS = 1e-8  # keeps a constant state coordinate (zero variance) from dividing by zero
 _ADV_EPS = 1e-8  # same for a minibatch of identical advantages
 _ADAM_EPS = 1e-5  # the usual PPO choice; 1e-8 lets tiny second moments blow up late updates
 
-Params = Any  # a flax parameter pytree
-
-
-# ---------------------------------------------------------------------------
-# The MDP
-# ---------------------------------------------------------------------------
-
-
-class ModelMDP(NamedTuple):
-    """An MDP as pure functions (holds callables: pass it by closure into jitted code).
-
-    ``D`` is the state dimension, ``A`` the action dimension. ``step_fn`` and
-    ``reward_fn`` receive actions already clipped to ``[action_low,
-    action_high]``. ``terminal_fn`` is evaluated on the state an action leads
-    to; return ``False`` for tasks that only end at the horizon.
-    """
-
-    init_fn: Callable[[jax.Array], jax.Array]  # key -> s_0 (D,)
-    step_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]  # key, s (D,), a (A,) -> s' (D,)
-    reward_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]  # s (D,), a (A,), s' (D,) -> ()
-    terminal_fn: Callable[[jax.Array], jax.Array]  # s' (D,) -> () bool
-    horizon: int  # episode length limit (a Python int)
-    action_low: jax.Array  # (A,)
-    action_high: jax.Array  # (A,)
-
-
-def _never_terminal(state: jax.Array) -> jax.Array:
-    del state
-    return jnp.asarray(False)
-
-
-def mdp_from_ssm(
-    ssm: GaussianSSM,
-    reward_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array],
-    horizon: int,
-    action_low: ArrayLike,
-    action_high: ArrayLike,
-    terminal_fn: Callable[[jax.Array], jax.Array] | None = None,
-) -> ModelMDP:
-    """The MDP of a Gaussian state-space model: ``s_0 ~ N(mu0, Sigma0)``, ``s' ~ N(f(s, a), Q)``.
-
-    This is the MDP EMBRL optimizes its policy in (Algorithm 1, line 16) when
-    ``ssm`` is the learned model (``f(s, a) = s + net_phi(s, a)``, ``Q =
-    Q_phi``). Observations play no part. Call it inside the jitted function
-    that builds ``ssm`` from the model parameters.
-
-    Args:
-      ssm: the model; ``transition_fn``, ``transition_cov``, ``init_mean`` and
-        ``init_cov`` are used.
-      reward_fn: ``r(s (D,), a (A,), s' (D,)) -> ()``, the known or learned reward.
-      horizon: episode length.
-      action_low: ``(A,)`` lower action bounds.
-      action_high: ``(A,)`` upper action bounds.
-      terminal_fn: ``(D,) -> ()`` bool; ``None`` for episodes that only end at
-        the horizon.
-
-    Returns:
-      a ``ModelMDP``.
-
-    >>> import jax, jax.numpy as jnp
-    >>> from embrl_jax import GaussianSSM
-    >>> ssm = GaussianSSM(lambda s, a: s + a, lambda s: s, 0.01 * jnp.eye(1), jnp.eye(1),
-    ...                   jnp.zeros(1), jnp.eye(1))
-    >>> mdp = mdp_from_ssm(ssm, lambda s, a, s2: -s2[0] ** 2, 10, -jnp.ones(1), jnp.ones(1))
-    >>> mdp.step_fn(jax.random.PRNGKey(0), jnp.zeros(1), jnp.ones(1)).shape
-    (1,)
-    """
-    init_chol = linalg.cholesky(jnp.asarray(ssm.init_cov))
-    noise_chol = linalg.cholesky(jnp.asarray(ssm.transition_cov))
-    init_mean = jnp.asarray(ssm.init_mean)
-
-    def init_fn(key: jax.Array) -> jax.Array:
-        noise = jax.random.normal(key, init_mean.shape, init_mean.dtype)
-        return init_mean + linalg.mv(init_chol, noise)
-
-    def step_fn(key: jax.Array, state: jax.Array, action: jax.Array) -> jax.Array:
-        mean = ssm.transition_fn(state, action)
-        noise = jax.random.normal(key, mean.shape, mean.dtype)
-        return mean + linalg.mv(noise_chol, noise)
-
-    return ModelMDP(
-        init_fn=init_fn,
-        step_fn=step_fn,
-        reward_fn=reward_fn,
-        terminal_fn=_never_terminal if terminal_fn is None else terminal_fn,
-        horizon=int(horizon),
-        action_low=jnp.asarray(action_low),
-        action_high=jnp.asarray(action_high),
-    )
-
-
-def _clip_action(action: jax.Array, low: ArrayLike, high: ArrayLike) -> jax.Array:
-    """``clip(action (..., A), low (A,), high (A,))`` with explicit broadcasting."""
-    low = jnp.broadcast_to(jnp.asarray(low, action.dtype), action.shape)
-    high = jnp.broadcast_to(jnp.asarray(high, action.dtype), action.shape)
-    return jnp.clip(action, low, high)
-
-
-def _check_mdp(mdp: ModelMDP, state_dim: int, action_dim: int) -> None:
-    """Raises ``ValueError`` when ``mdp`` does not fit a policy for ``(D,) -> (A,)`` (at trace time)."""
-    checks.positive_int("mdp.horizon", mdp.horizon)
-    for name in ("action_low", "action_high"):
-        shape = tuple(np.shape(getattr(mdp, name)))
-        if shape != (action_dim,):
-            raise ValueError(f"mdp.{name} must have shape (A,) = ({action_dim},) to match the policy, got {shape}")
-    if checks.is_concrete(mdp.action_low) and checks.is_concrete(mdp.action_high):
-        if np.any(np.asarray(mdp.action_low) > np.asarray(mdp.action_high)):
-            raise ValueError("mdp.action_low must be <= mdp.action_high elementwise")
-    key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
-    state = jax.eval_shape(mdp.init_fn, key)
-    if tuple(state.shape) != (state_dim,):
-        raise ValueError(
-            f"mdp.init_fn must return a state of shape (D,) = ({state_dim},) to match the policy, "
-            f"got {tuple(state.shape)}"
-        )
-    action = jax.ShapeDtypeStruct((action_dim,), state.dtype)
-    nxt = jax.eval_shape(mdp.step_fn, key, state, action)
-    if tuple(nxt.shape) != (state_dim,):
-        raise ValueError(f"mdp.step_fn must return a state of shape ({state_dim},), got {tuple(nxt.shape)}")
-    reward = jax.eval_shape(mdp.reward_fn, state, action, state)
-    if tuple(reward.shape) != ():
-        raise ValueError(f"mdp.reward_fn must return a scalar, got shape {tuple(reward.shape)}")
-    done = jax.eval_shape(mdp.terminal_fn, state)
-    if tuple(done.shape) != ():
-        raise ValueError(f"mdp.terminal_fn must return a scalar, got shape {tuple(done.shape)}")
-
-
-# ---------------------------------------------------------------------------
-# Networks
-# ---------------------------------------------------------------------------
-
-
-def orthogonal_init(scale: float = 1.0):
-    """Orthogonal initializer for 2-D kernels, by Gram-Schmidt instead of LAPACK QR.
-
-    Draws the same normal ``(max(n, m), min(n, m))`` matrix as
-    ``flax.linen.initializers.orthogonal`` and returns the ``Q`` of its QR
-    decomposition with a positive diagonal ``R`` (what flax returns after its
-    sign correction), transposed when the kernel is wide, times ``scale``.
-    Classical Gram-Schmidt with one re-orthogonalization pass, in plain jnp:
-    flax's version calls LAPACK's ``orgqr``, whose batched kernel (the seeds
-    of a vmapped ``train``) splits its batch over XLA's intra-op thread pool
-    and waits for the parts; two such kernels running at once on a 2-core CPU
-    held both pool threads and the run never finished.
-
-    >>> import jax, jax.numpy as jnp
-    >>> w = orthogonal_init(2.0)(jax.random.key(0), (3, 5))
-    >>> bool(jnp.allclose(w @ w.T, 4.0 * jnp.eye(3), atol=1e-5))
-    True
-    """
-
-    def init(key: jax.Array, shape, dtype=jnp.float32) -> jax.Array:
-        if len(shape) != 2:
-            raise ValueError(f"orthogonal_init needs a 2-D kernel shape, got {shape}")
-        rows, cols = shape
-        tall = (rows, cols) if rows >= cols else (cols, rows)
-        a = jax.random.normal(key, tall, dtype)
-
-        def _column(q, j):
-            """Orthonormalizes column j against the columns already in q (zeros beyond j)."""
-            v = a[:, j]
-            for _ in range(2):
-                v = v - q @ (q.T @ v)
-            return q.at[:, j].set(v / jnp.linalg.norm(v)), None
-
-        q, _ = jax.lax.scan(_column, jnp.zeros(tall, dtype), jnp.arange(tall[1]))
-        q = q if rows >= cols else q.T
-        return scale * q
-
-    return init
-
-
-def _dense(features: int, scale: float, name: str) -> nn.Dense:
-    return nn.Dense(features, kernel_init=orthogonal_init(scale), bias_init=nn.initializers.zeros, name=name)
-
-
-class GaussianPolicy(nn.Module):
-    """Diagonal Gaussian policy: ``tanh`` MLP mean, state-independent log-std.
-
-    ``__call__(observation (..., D)) -> (mean (..., A), log_std (A,))``.
-    """
-
-    action_dim: int
-    hidden_sizes: Sequence[int] = (64, 64)
-    init_log_std: float = 0.0
-
-    @nn.compact
-    def __call__(self, observation: jax.Array) -> tuple[jax.Array, jax.Array]:
-        x = observation
-        for i, size in enumerate(self.hidden_sizes):
-            x = jnp.tanh(_dense(size, math.sqrt(2.0), f"hidden_{i}")(x))
-        mean = _dense(self.action_dim, 0.01, "mean")(x)
-        log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.action_dim,))
-        return mean, log_std
-
-
-class ValueNetwork(nn.Module):
-    """State-value function: ``tanh`` MLP, ``__call__(observation (..., D)) -> (...)``."""
-
-    hidden_sizes: Sequence[int] = (64, 64)
-
-    @nn.compact
-    def __call__(self, observation: jax.Array) -> jax.Array:
-        x = observation
-        for i, size in enumerate(self.hidden_sizes):
-            x = jnp.tanh(_dense(size, math.sqrt(2.0), f"hidden_{i}")(x))
-        return _dense(1, 1.0, "value")(x)[..., 0]
-
-
-def _hidden_sizes(params: Params) -> tuple[int, ...]:
-    layers = params["params"]
-    count = sum(1 for name in layers if name.startswith("hidden_"))
-    return tuple(int(layers[f"hidden_{i}"]["kernel"].shape[1]) for i in range(count))
-
-
-def _policy_net(policy_params: Params) -> GaussianPolicy:
-    """The ``GaussianPolicy`` whose parameters these are (architecture read from the shapes)."""
-    action_dim = int(policy_params["params"]["mean"]["kernel"].shape[1])
-    return GaussianPolicy(action_dim=action_dim, hidden_sizes=_hidden_sizes(policy_params))
-
-
-def _value_net(value_params: Params) -> ValueNetwork:
-    return ValueNetwork(hidden_sizes=_hidden_sizes(value_params))
-
-
-def _input_dim(params: Params) -> int:
-    return int(params["params"]["hidden_0"]["kernel"].shape[0])
-
-
-def _distribution(mean: jax.Array, log_std: jax.Array) -> distrax.MultivariateNormalDiag:
-    # Broadcast explicitly: the (A,) log-std meets a (..., A) mean under rank-promotion="raise".
-    return distrax.MultivariateNormalDiag(mean, jnp.exp(jnp.broadcast_to(log_std, mean.shape)))
-
-
-def _policy_distribution(policy_params: Params, observation: jax.Array) -> distrax.MultivariateNormalDiag:
-    mean, log_std = _policy_net(policy_params).apply(policy_params, observation)
-    return _distribution(mean, log_std)
+Params = models.Params  # a flax parameter pytree
 
 
 # ---------------------------------------------------------------------------
@@ -421,8 +204,8 @@ def normalize_observation(stats: RunningStats, observation: ArrayLike) -> jax.Ar
 class PPOParams(NamedTuple):
     """Trainable parameters."""
 
-    policy: Params  # GaussianPolicy variables
-    value: Params  # ValueNetwork variables
+    policy: Params  # models.GaussianPolicy variables
+    value: Params  # models.ValueNetwork variables
 
 
 class PPOState(NamedTuple):
@@ -431,14 +214,6 @@ class PPOState(NamedTuple):
     params: PPOParams
     opt_state: optax.OptState  # Adam state (after global-norm clipping), same structure as params
     normalizer: RunningStats  # (D,) state statistics the policy's inputs are standardized with
-
-
-class EnvState(NamedTuple):
-    """The ``N`` parallel episodes of a rollout."""
-
-    states: jax.Array  # (N, D) current MDP states
-    steps: jax.Array  # (N,) int32 steps taken in the current episode
-    returns: jax.Array  # (N,) undiscounted return of the current episode so far
 
 
 class Transition(NamedTuple):
@@ -600,9 +375,9 @@ def ppo_loss(params: PPOParams, batch: UpdateBatch, config: PPOConfig) -> tuple[
     Returns:
       ``(loss (), LossInfo)``.
     """
-    dist = _policy_distribution(params.policy, batch.observations)
+    dist = models.policy_distribution(params.policy, batch.observations)
     log_probs = dist.log_prob(batch.actions)
-    values = _value_net(params.value).apply(params.value, batch.observations)
+    values = models.value_net(params.value).apply(params.value, batch.observations)
     advantages = batch.advantages
     if config.normalize_advantages:
         advantages = (advantages - jnp.mean(advantages)) / (jnp.std(advantages) + _ADV_EPS)
@@ -626,17 +401,6 @@ def ppo_loss(params: PPOParams, batch: UpdateBatch, config: PPOConfig) -> tuple[
 # ---------------------------------------------------------------------------
 # Rollout and update
 # ---------------------------------------------------------------------------
-
-
-def env_reset(key: jax.Array, mdp: ModelMDP, num_envs: int) -> EnvState:
-    """Starts ``num_envs`` episodes from ``mdp.init_fn``.
-
-    Returns:
-      ``EnvState(states (N, D), steps (N,) zeros, returns (N,) zeros)``.
-    """
-    states = jax.vmap(mdp.init_fn)(jax.random.split(key, num_envs))
-    zeros = jnp.zeros(num_envs, states.dtype)
-    return EnvState(states, jnp.zeros(num_envs, jnp.int32), zeros)
 
 
 def collect_rollout(
@@ -667,8 +431,8 @@ def collect_rollout(
       ``(env_state after K steps, Transition with [K, N] leading axes)``.
     """
     num_envs = env_state.states.shape[0]
-    policy_net = _policy_net(params.policy)
-    value_net = _value_net(params.value)
+    policy_net = models.policy_net(params.policy)
+    value_net = models.value_net(params.value)
     low = jnp.asarray(mdp.action_low)
     high = jnp.asarray(mdp.action_high)
 
@@ -676,11 +440,11 @@ def collect_rollout(
         """One action in every environment, with automatic reset."""
         key_action, key_step, key_reset = jax.random.split(key_t, 3)
         observations = normalize_observation(normalizer, carry.states)
-        dist = _distribution(*policy_net.apply(params.policy, observations))
+        dist = models.action_distribution(*policy_net.apply(params.policy, observations))
         actions = dist.sample(seed=key_action).astype(carry.states.dtype)
         log_probs = dist.log_prob(actions)
         values = value_net.apply(params.value, observations)
-        env_actions = _clip_action(actions, low, high)
+        env_actions = clip_action(actions, low, high)
         next_states = jax.vmap(mdp.step_fn)(jax.random.split(key_step, num_envs), carry.states, env_actions)
         rewards = jax.vmap(mdp.reward_fn)(carry.states, env_actions, next_states).astype(carry.returns.dtype)
         terminated = jax.vmap(mdp.terminal_fn)(next_states).astype(bool)
@@ -793,8 +557,8 @@ def ppo_init(key: jax.Array, config: PPOConfig, obs_dim: int, action_dim: int) -
         checks.positive_int(name, value)
     key_policy, key_value = jax.random.split(key)
     dummy = jnp.zeros((obs_dim,))
-    policy = GaussianPolicy(action_dim, tuple(config.hidden_sizes), config.init_log_std).init(key_policy, dummy)
-    value = ValueNetwork(tuple(config.hidden_sizes)).init(key_value, dummy)
+    policy = models.GaussianPolicy(action_dim, tuple(config.hidden_sizes), config.init_log_std).init(key_policy, dummy)
+    value = models.ValueNetwork(tuple(config.hidden_sizes)).init(key_value, dummy)
     params = PPOParams(policy, value)
     return PPOState(params, _optimizer(config).init(params), running_stats_init(obs_dim))
 
@@ -804,7 +568,7 @@ def _update_batch(
 ) -> UpdateBatch:
     """GAE on a rollout (with the time-limit bootstrap), flattened to ``M = K * N`` samples."""
     observations = normalize_observation(normalizer, traj.states)
-    last_values = _value_net(params.value).apply(params.value, normalize_observation(normalizer, env.states))
+    last_values = models.value_net(params.value).apply(params.value, normalize_observation(normalizer, env.states))
     values = jnp.concatenate([traj.values, last_values[None]], axis=0)
     rewards = traj.rewards + config.gamma * traj.bootstrap_values
     advantages, returns = gae(rewards, values, traj.dones, config.gamma, config.gae_lambda)
@@ -848,9 +612,9 @@ def ppo_train(key: jax.Array, state: PPOState, mdp: ModelMDP, config: PPOConfig)
     Raises:
       ValueError: at trace time, when ``mdp`` does not fit the policy's shapes.
     """
-    state_dim = _input_dim(state.params.policy)
+    state_dim = models.input_dim(state.params.policy)
     action_dim = int(state.params.policy["params"]["mean"]["kernel"].shape[1])
-    _check_mdp(mdp, state_dim, action_dim)
+    check_mdp(mdp, state_dim, action_dim)
     if state.normalizer.mean.shape != (state_dim,):
         raise ValueError(
             f"state.normalizer has {state.normalizer.mean.shape} features, the policy reads ({state_dim},)"
@@ -922,22 +686,22 @@ def policy_action(
     else:
         raise ValueError(f"params_or_state must be a PPOState or PPOParams, got {type(params_or_state).__name__}")
     observation = jnp.asarray(observation)
-    dim = _input_dim(params.policy)
+    dim = models.input_dim(params.policy)
     if observation.ndim < 1 or observation.shape[-1] != dim:
         raise ValueError(f"observation must have shape (..., {dim}), got {observation.shape}")
     if isinstance(params_or_state, PPOState):
         observation = normalize_observation(params_or_state.normalizer, observation)
-    mean, log_std = _policy_net(params.policy).apply(params.policy, observation)
+    mean, log_std = models.policy_net(params.policy).apply(params.policy, observation)
     if deterministic:
         action = mean
     else:
         if key is None:
             raise ValueError("policy_action needs a key when deterministic=False")
-        action = _distribution(mean, log_std).sample(seed=key).astype(mean.dtype)
+        action = models.action_distribution(mean, log_std).sample(seed=key).astype(mean.dtype)
     if (action_low is None) != (action_high is None):
         raise ValueError("give both action_low and action_high, or neither")
     if action_low is not None:
-        action = _clip_action(action, action_low, action_high)
+        action = clip_action(action, action_low, action_high)
     return action
 
 
@@ -960,9 +724,9 @@ def episode_returns(
       ``(E,)``.
     """
     checks.positive_int("num_episodes", num_episodes)
-    state_dim = _input_dim(state.params.policy)
+    state_dim = models.input_dim(state.params.policy)
     action_dim = int(state.params.policy["params"]["mean"]["kernel"].shape[1])
-    _check_mdp(mdp, state_dim, action_dim)
+    check_mdp(mdp, state_dim, action_dim)
     key_init, key_steps = jax.random.split(key)
     env = env_reset(key_init, mdp, num_episodes)
     alive = jnp.ones(num_episodes, bool)

@@ -9,18 +9,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from embrl_jax import GaussianSSM
-from embrl_jax import ppo
+from embrl_jax import GaussianSSM, models, ppo
+from embrl_jax.mdp import ModelMDP, env_reset, mdp_from_ssm
 from embrl_jax.ppo import (
-    ModelMDP,
     PPOConfig,
     RunningStats,
     collect_rollout,
-    env_reset,
     episode_returns,
     evaluate,
     gae,
-    mdp_from_ssm,
     normalize_observation,
     policy_action,
     policy_loss,
@@ -252,7 +249,7 @@ def test_rollout_auto_resets_bootstraps_and_clips():
     ref_log_prob = -0.5 * ((raw - mean) / math.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
     np.testing.assert_allclose(traj.log_probs, ref_log_prob, rtol=1e-5, atol=1e-5)
 
-    next_values = np.asarray(ppo._value_net(state.params.value).apply(state.params.value, traj.states + 1.0))
+    next_values = np.asarray(models.value_net(state.params.value).apply(state.params.value, traj.states + 1.0))
     for b in range(num_envs):
         assert s[0, b] in (0.0, 10.0)
         episode_return, episode_steps = 0.0, 0
@@ -491,7 +488,7 @@ def test_orthogonal_init_matches_flax_without_lapack(shape):
     from flax import linen as nn
 
     key = jax.random.key(3)
-    ours = ppo.orthogonal_init(1.4)(key, shape)
+    ours = models.orthogonal_init(1.4)(key, shape)
     np.testing.assert_allclose(ours, nn.initializers.orthogonal(1.4)(key, shape), atol=1e-5)
     init = jax.vmap(lambda k: ppo.ppo_init(k, ppo.PPOConfig(), 3, 1))
     jaxpr = str(jax.make_jaxpr(init)(jax.random.split(key, 2)))

@@ -17,8 +17,9 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from embrl_jax import em, models, ppo
+from embrl_jax import em, models
 from embrl_jax.filters import online
+from embrl_jax.mdp import ModelMDP, mdp_from_ssm
 from embrl_jax.ssm import GaussianSSM
 from embrl_jax.task import TaskTrajectory
 
@@ -43,7 +44,7 @@ class ModelLearner(NamedTuple):
     init: Callable[[jax.Array], ModelState]  # key -> model state
     step: Callable[[jax.Array, ModelState, TaskTrajectory], tuple[ModelState, LearnInfo]]  # one step on (B, ...) data
     reward: Callable[[ModelState], RewardFn]  # the reward the policy optimizes, in the model's space
-    mdp: Callable[[ModelState], ppo.ModelMDP]  # the MDP PPO trains the policy in
+    mdp: Callable[[ModelState], ModelMDP]  # the MDP PPO trains the policy in
     online_filter: Callable[[ModelState], online.OnlineFilter]  # what the policy runs through on the true system
     model_error: Callable[[ModelState, TaskTrajectory], jax.Array]  # one-step error on true states (NaN: n/a)
     policy_dim: int  # X
@@ -55,13 +56,13 @@ def info_from_em(info: em.EMInfo) -> LearnInfo:
     return LearnInfo(elbo=info.elbo_after, accept_rate=info.accept_rate)
 
 
-def gaussian_mdp(env, known, reward: Callable[[ModelState], RewardFn]) -> Callable[[em.EMState], ppo.ModelMDP]:
+def gaussian_mdp(env, known, reward: Callable[[ModelState], RewardFn]) -> Callable[[em.EMState], ModelMDP]:
     """The MDP of a learned ``f_phi, Q_phi`` with the known parts ``known`` (Algorithm 1, line 16)."""
     horizon = int(env.horizon)
 
-    def mdp(state: em.EMState) -> ppo.ModelMDP:
+    def mdp(state: em.EMState) -> ModelMDP:
         ssm = models.dynamics_ssm(state.dynamics, known)
-        return ppo.mdp_from_ssm(ssm, reward(state), horizon, env.action_low, env.action_high)
+        return mdp_from_ssm(ssm, reward(state), horizon, env.action_low, env.action_high)
 
     return mdp
 

@@ -15,9 +15,9 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from embrl_jax import ppo
 from embrl_jax.filters import online
 from embrl_jax.learners import base
+from embrl_jax.mdp import mdp_from_ssm
 from embrl_jax.ssm import GaussianSSM
 from embrl_jax.task import TaskTrajectory
 
@@ -52,7 +52,7 @@ def learner(env, ssm: GaussianSSM, execution: Callable[[GaussianSSM], online.Onl
         init=lambda key: (),
         step=step,
         reward=lambda state: env.reward,
-        mdp=lambda state: ppo.mdp_from_ssm(ssm, env.reward, int(env.horizon), env.action_low, env.action_high),
+        mdp=lambda state: mdp_from_ssm(ssm, env.reward, int(env.horizon), env.action_low, env.action_high),
         online_filter=lambda state: execution(ssm),
         model_error=lambda state, data: _one_step_error(ssm, data),
         policy_dim=int(env.state_dim),

@@ -55,9 +55,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from embrl_jax import em, linalg, models, ppo
+from embrl_jax import em, linalg, models
 from embrl_jax.filters import online
 from embrl_jax.learners import base, regression
+from embrl_jax.mdp import ModelMDP
 from embrl_jax.task import TaskTrajectory, obs_shape
 
 
@@ -203,7 +204,7 @@ def recurrent_mdp(
     horizon: int,
     action_low: jax.Array,
     action_high: jax.Array,
-) -> ppo.ModelMDP:
+) -> ModelMDP:
     """The MDP of a learned ROR model (see the module docstring); states ``(2 H + O,)``.
 
     Args:
@@ -214,7 +215,7 @@ def recurrent_mdp(
       action_low, action_high: ``(A,)`` bounds.
 
     Returns:
-      ``ppo.ModelMDP``.
+      ``ModelMDP``.
     """
     fns = models.recurrent_observation_fns(params)
     cell_size = _cell_size(params)
@@ -235,7 +236,7 @@ def recurrent_mdp(
         del x  # as OR's MDP: episodes end at the horizon
         return jnp.asarray(False)
 
-    return ppo.ModelMDP(
+    return ModelMDP(
         init_fn=init_fn,
         step_fn=step_fn,
         reward_fn=reward_fn,
@@ -323,7 +324,7 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
             return models.reward_fn(state.reward)
         return lambda x, a, x_next: known(x[2 * cell_size :], a, x_next[2 * cell_size :])
 
-    def mdp(state: RORState) -> ppo.ModelMDP:
+    def mdp(state: RORState) -> ModelMDP:
         return recurrent_mdp(
             state.model, reward(state), parts.init_mean, parts.init_cov, env.horizon, env.action_low, env.action_high
         )
