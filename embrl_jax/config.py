@@ -99,7 +99,7 @@ class EMConfig:
       ess_threshold: the PF resamples when ESS < threshold * N; 1.0 (always) is the bootstrap filter of the paper.
       em_iterations: EM iterations per batch; 3, since the posterior moves little after the first E-steps.
       m_steps: gradient steps per EM iteration; 20 is a partial (generalized EM) M-step the gate rarely rejects.
-      m_step_samples: smoothed trajectories per batch trajectory each particle M-step draws (None: all M).
+      m_step_samples: smoothed trajectories per batch trajectory each particle M-step draws (None: all M, the paper's).
       learning_rate: Adam step of the dynamics network; 1e-3, as larger steps overshoot once Q_phi is small.
       noise_learning_rate: Adam step of chol_raw (log-std diagonal); 1e-3, faster settles no better under EM.
       weight_decay: AdamW decay of the dynamics network (MAP-EM); 0, the paper's maximum-likelihood EM.
@@ -279,8 +279,8 @@ class PPOConfig:
         return self.batch_size * self.num_updates
 
 
-TRAIN_EM = EMConfig(gate_tolerance=1.0, weight_decay=3.0)
-"""``TrainConfig().em``: ``EMConfig()`` with two changes for training runs, the same for every method.
+TRAIN_EM = EMConfig(gate_tolerance=1.0, weight_decay=3.0, m_step_samples=8)
+"""``TrainConfig().em``: ``EMConfig()`` with three changes for training runs, the same for every method.
 
 - ``gate_tolerance=1.0`` nat per trajectory: Adam's steps oscillate by about
   that much near a fit, and a strict gate rejects them and stalls learning
@@ -288,7 +288,14 @@ TRAIN_EM = EMConfig(gate_tolerance=1.0, weight_decay=3.0)
 - ``weight_decay=3.0`` on the dynamics network (every method, so the model
   class and optimizer stay the same): without it EK-EMBRL on diff_drive
   overfits the smoothed states and 2 of 5 seeds never left the random
-  policy's return (``experiments/README.md``).
+  policy's return (``experiments/README.md``);
+- ``m_step_samples=8``: each particle M-step's gradient and gate use 8 of
+  the 32 smoothed trajectories per batch trajectory (a fresh draw per update,
+  both Q values of the gate on the same draw). On pendulum it made a P-EMBRL
+  model-learning step 3.6x cheaper at the same held-out one-step error
+  (0.0415 ± 0.0070 against 0.0405 ± 0.0061 with all 32, 3 seeds;
+  ``python -m experiments.m_step_samples``). EK-EMBRL's closed-form Q and
+  the regression learners are unaffected.
 """
 
 TRAIN_PPO = PPOConfig(num_updates=20)

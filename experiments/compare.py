@@ -1,6 +1,7 @@
 """Final evaluation return of each method on one task, over vmapped seeds.
 
     python -m experiments.compare --env pendulum --methods p-embrl,or,tsr --seeds 5 [--outer-steps N]
+        [--set policy_updates=model_step --set em.m_step_samples=8 --out FILE]
 
 Each method runs ``make_train`` with its default ``TrainConfig`` (our
 choices, see ``embrl_jax/train.py``), all seeds in one ``jax.vmap``. Prints a
@@ -11,7 +12,11 @@ methods, and wall time. Writes ``--out`` (default
 and each method's per-seed results, after each method. It resumes: methods
 already in the file (for the same seeds and outer steps) are kept and not
 run again, so a killed run continues with the next method, and a later
-``--methods`` adds methods to the same table.
+``--methods`` adds methods to the same table. ``--set FIELD=VALUE``
+(repeatable; ``em.`` and ``ppo.`` for the nested configs, values as on the
+``embrl`` command line) changes a ``TrainConfig`` setting for every method
+alike; the settings are part of the file's setup, so runs with other
+settings need their own ``--out``.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import numpy as np
 
 import envs
 from benchmarks.timing import machine
+from embrl_jax.cli import flags
 from embrl_jax.stats import mean_interval
 from embrl_jax.rollout import random_return
 from embrl_jax.train import TrainConfig, make_train
@@ -57,17 +63,49 @@ def _write(path: str, data: dict) -> None:
     os.replace(path + ".tmp", path)
 
 
+def _overrides(pairs: list[str]) -> dict:
+    """``["em.m_step_samples=8", ...]`` -> ``{"em": {"m_step_samples": 8}, ...}``, typed by the fields' annotations."""
+    hints = {".".join(s.path): s.hint for s in flags.settings()}
+    out: dict = {}
+    for pair in pairs:
+        name, sep, text = pair.partition("=")
+        if not sep or name not in hints:
+            raise SystemExit(f"--set {pair!r}: expected FIELD=VALUE with a TrainConfig field such as em.m_step_samples")
+        head, _, tail = name.rpartition(".")
+        value = flags.parse_value(text, hints[name])
+        if head:
+            out.setdefault(head, {})[tail] = value
+        else:
+            out[tail] = value
+    return out
+
+
+def _config(method: str, overrides: dict, outer_steps: int | None) -> TrainConfig:
+    config = TrainConfig(method=method)
+    nested = {k: dataclasses.replace(getattr(config, k), **v) for k, v in overrides.items() if isinstance(v, dict)}
+    flat = {k: v for k, v in overrides.items() if not isinstance(v, dict)}
+    config = dataclasses.replace(config, **flat, **nested)
+    return dataclasses.replace(config, num_outer_steps=outer_steps) if outer_steps else config
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="pendulum")
     parser.add_argument("--methods", default="p-embrl,or,tsr")
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--outer-steps", type=int, default=None)
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a TrainConfig setting for every method (repeatable), e.g. em.m_step_samples=8")
     parser.add_argument("--out", default=None, help="JSON file (default results/compare/<env>.json)")
     args = parser.parse_args()
+    overrides = _overrides(args.set)
+    if overrides and not args.out:
+        raise SystemExit("--set changes the setup: pass an --out for its results")
     out = args.out or os.path.join("results", "compare", f"{args.env}.json")
     command = "python -m experiments.compare " + " ".join(sys.argv[1:])
     setup = {"env": args.env, "seeds": args.seeds, "outer_steps": args.outer_steps}
+    if overrides:
+        setup["settings"] = sorted(args.set)
     previous = _read(out, setup)
     env = envs.make(args.env)
     keys = jax.random.split(jax.random.key(0), args.seeds)
@@ -78,9 +116,7 @@ def main():
         if method in results:
             print(f"{method}: kept from {out}", flush=True)
             continue
-        config = TrainConfig(method=method)
-        if args.outer_steps:
-            config = dataclasses.replace(config, num_outer_steps=args.outer_steps)
+        config = _config(method, overrides, args.outer_steps)
         start = time.perf_counter()
         _, metrics = jax.jit(jax.vmap(make_train(env, config)))(keys)
         final = np.asarray(metrics.eval_return)[:, -1]
