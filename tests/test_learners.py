@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -99,8 +100,7 @@ def test_ek_embrl_k_first_e_step_uses_the_prior(cartpole):
         return via_learner.dynamics, with_prior.dynamics, no_prior.dynamics
 
     via_learner, with_prior, no_prior = steps(jax.random.key(3))
-    for a, b in zip(jax.tree.leaves(via_learner), jax.tree.leaves(with_prior)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    chex.assert_trees_all_equal(via_learner, with_prior)
     assert _changed(via_learner, no_prior)
 
 

@@ -4,6 +4,7 @@ import dataclasses
 import math
 import re
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -239,7 +240,7 @@ def test_rollout_auto_resets_bootstraps_and_clips():
     traj = jax.tree.map(np.asarray, traj)
     s, raw, rewards = traj.states[..., 0], traj.actions[..., 0], traj.rewards
     final_states = np.asarray(env.states[:, 0])
-    assert traj.states.shape == (steps, num_envs, 1) and traj.actions.shape == (steps, num_envs, 1)
+    chex.assert_shape([traj.states, traj.actions], (steps, num_envs, 1))
     # The MDP saw clipped actions; PPO keeps the unclipped sample (std 1 >> the 0.1 bound).
     np.testing.assert_allclose(rewards, np.clip(raw, -_BOUND, _BOUND), rtol=1e-6)
     assert np.mean(np.abs(raw) > _BOUND) > 0.5
@@ -342,11 +343,10 @@ def test_ppo_train_compiles_once_and_is_deterministic():
     out_b = train(jax.random.PRNGKey(1), state)
     out_c = train(jax.random.PRNGKey(2), out_a[0])  # a warm start reuses the compiled function
     assert len(traces) == 1
-    for a, b in zip(jax.tree.leaves(out_a), jax.tree.leaves(out_b)):
-        np.testing.assert_array_equal(a, b)
+    chex.assert_trees_all_equal(out_a, out_b)
     new_state, info = out_a
-    assert all(leaf.shape == (config.num_updates,) for leaf in info)
-    assert np.all(np.isfinite(info.total_loss)) and np.all(np.isfinite(info.approx_kl))
+    chex.assert_shape(list(info), (config.num_updates,))
+    chex.assert_tree_all_finite((info.total_loss, info.approx_kl))
     # The normalizer absorbed every state of every rollout.
     assert float(new_state.normalizer.count) == config.total_steps
     assert float(out_c[0].normalizer.count) == 2 * config.total_steps
@@ -363,7 +363,7 @@ def test_ppo_train_vmaps_over_seeds():
         return ppo_train(key_train, ppo_init(key_init, config, obs_dim=1, action_dim=1), mdp, config)
 
     states, infos = jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(0), 2))
-    assert infos.policy_loss.shape == (2, config.num_updates)
+    chex.assert_shape(infos.policy_loss, (2, config.num_updates))
     kernels = states.params.policy["params"]["mean"]["kernel"]
     assert kernels.shape[0] == 2 and not np.allclose(kernels[0], kernels[1])
     assert not np.allclose(infos.value_loss[0], infos.value_loss[1])
@@ -375,7 +375,7 @@ def test_ppo_train_runs_in_float64(x64):
     state = ppo_init(jax.random.PRNGKey(0), config, obs_dim=1, action_dim=1)
     state, info = jax.jit(lambda k, s: ppo_train(k, s, mdp, config))(jax.random.PRNGKey(1), state)
     assert state.normalizer.mean.dtype == jnp.float64
-    assert np.all(np.isfinite(info.total_loss))
+    chex.assert_tree_all_finite(info.total_loss)
 
 
 def test_ppo_train_rejects_mdp_that_does_not_fit_the_policy():

@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -72,8 +73,7 @@ def test_nan_rows_are_masked_and_replaced_by_the_prediction(linear):
     params = params._replace(net=jax.tree_util.tree_map(lambda x: x + 0.1, params.net))
     gappy = observations.at[0, 5].set(jnp.nan).at[1, 0].set(jnp.nan).at[1, 7, 1].set(jnp.nan)
     loss, grads = _loss(params, gappy, actions, fill)
-    assert np.isfinite(loss)
-    assert all(np.all(np.isfinite(g)) for g in jax.tree_util.tree_leaves(grads))
+    chex.assert_tree_all_finite((loss, grads))
     run = _passes(params, gappy, actions, fill)
     np.testing.assert_allclose(loss, _reference_loss(gappy, run.means, np.diagonal(params.chol_raw)), rtol=1e-5)
     # What the LSTM consumed: the prediction at a missing row, fill for a missing o_0, the data elsewhere.
@@ -150,8 +150,7 @@ def test_mdp_state_layout_and_ppo_runs_in_it(pendulum):
     config = dataclasses.replace(RTINY.ppo, num_updates=1)
     policy = ppo.ppo_init(jax.random.key(3), config, learner.policy_dim, env.action_dim)
     policy, info = jax.jit(lambda k, p: ppo.ppo_train(k, p, learner.mdp(state), config))(jax.random.key(4), policy)
-    assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(policy))
-    assert np.isfinite(info.total_loss).all()
+    chex.assert_tree_all_finite((policy, info.total_loss))
 
 
 def test_online_filter_summary_is_the_mdp_state_along_the_real_history(pendulum):
@@ -193,14 +192,7 @@ def test_train_state_checkpoints(tmp_path, pendulum):
     assert isinstance(state.model, ror.RORState)
     checkpoint.save(tmp_path, 0, state)
     restored = checkpoint.restore(tmp_path, trainer.init(jax.random.key(1)))
-    for a, b in zip(_leaves(state), _leaves(restored)):
-        np.testing.assert_array_equal(a, b)
-
-
-def _leaves(tree):
-    """The arrays of a pytree, PRNG keys as their raw data."""
-    raw = lambda x: jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
-    return [np.asarray(raw(x)) for x in jax.tree_util.tree_leaves(tree)]
+    chex.assert_trees_all_equal(state, restored)  # PRNG keys compared by their raw data
 
 
 @pytest.mark.slow
@@ -228,7 +220,7 @@ def test_landmark_observations_are_encoded_for_both_baselines(method):
     assert ex.beliefs.shape == (env.horizon + 1, learner.policy_dim) and np.all(np.isfinite(ex.beliefs))
     encoded = jax.vmap(env.encode_observation)(ex.observations)
     np.testing.assert_allclose(ex.beliefs[:, -features:], encoded, rtol=1e-6)
-    assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(state))
+    chex.assert_tree_all_finite(state)
 
 
 # ---------------------------------------------------------------------------
