@@ -70,7 +70,8 @@ class EMInfo(NamedTuple):
     """Diagnostics of one model-learning step (scalars unless noted)."""
 
     elbo_before: jax.Array  # batch-mean ELBO at the first E-step, before any update
-    elbo_after: jax.Array  # batch-mean ELBO at the last E-step run, after its M-steps
+    elbo_after: jax.Array  # batch-mean ELBO after the step: the last E-step's posterior under the final phi, or
+    # the previous one's where that E-step's first M-step was rejected (its posterior lowered F; the batch ended)
     accept_rate: jax.Array  # accepted / attempted M-steps
     smoothed_fraction: jax.Array  # fraction of trajectories that used the smoothed posterior
     em_iterations_run: jax.Array  # EM iterations performed (< em_iterations when a batch ended early)
@@ -460,7 +461,7 @@ class _EMCarry(NamedTuple):
     attempted: jax.Array  # () int32 attempted M-steps
     iterations: jax.Array  # () int32 EM iterations run
     elbo_before: jax.Array  # ()
-    elbo_after: jax.Array  # () F(q, phi) of the last iteration run: its posterior, its final phi
+    elbo_after: jax.Array  # () F(q, phi) at the last accepted (posterior, parameters) pair
     smoothed: jax.Array  # () sum over iterations of the smoothed fraction
     m_loss: jax.Array  # ()
     means: jax.Array  # (B, T+1, D) posterior means of the last E-step (for the reward model)
@@ -570,7 +571,9 @@ def _run_em_iteration(ctx: _Context, carry: _EMCarry, index: jax.Array, key: jax
         attempted=carry.attempted + jnp.sum(info.attempted.astype(jnp.int32)),
         iterations=carry.iterations + 1,
         elbo_before=jnp.where(index == 0, jnp.mean(out.elbo), carry.elbo_before),
-        elbo_after=-m.loss * (horizon + 1) + entropy,  # m.loss is -Q at m.dynamics on this posterior
+        # F(q, phi) at the last accepted pair: this iteration's posterior and final phi (m.loss is -Q there),
+        # unless its first M-step was rejected (its q' lowered F), which ends the batch at the previous pair.
+        elbo_after=jnp.where(info.accepted[0] | (index == 0), -m.loss * (horizon + 1) + entropy, carry.elbo_after),
         smoothed=carry.smoothed + jnp.mean(out.used_smoothed.astype(carry.smoothed.dtype)),
         m_loss=m.loss,
         means=_posterior_means(out.posterior),

@@ -82,7 +82,8 @@ def test_first_m_step_after_an_e_step_is_gated_on_f():
     np.testing.assert_allclose(float(info_2.accept_rate), 5 / 6)
     for got, want in zip(jax.tree_util.tree_leaves(state_2.dynamics), jax.tree_util.tree_leaves(state_1.dynamics)):
         np.testing.assert_array_equal(got, want)
-    np.testing.assert_allclose(float(info_2.elbo_after), float(f_new), rtol=1e-5)
+    # The step reports F at the last accepted pair, (q0, phi1), not the rejected F(q1, phi1).
+    np.testing.assert_allclose(float(info_2.elbo_after), float(info_1.elbo_after), rtol=1e-5)
     assert float(state_2.step_scale) == 0.5
 
 

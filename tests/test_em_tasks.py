@@ -38,7 +38,12 @@ def test_p_embrl_model_beats_observation_regression_on_pendulum(pendulum):
         assert np.all(np.isfinite(np.asarray(infos.m_loss)))
         if method == "pf":
             assert float(jnp.mean(infos.accept_rate)) > 0.5
-            assert np.all(np.asarray(infos.elbo_after) > np.asarray(infos.elbo_before)[0])
+            # Each model-learning step raises the ELBO of its own batch: the gates
+            # bound a fall by eps per update, and the steps climb (measured after -
+            # before: +1058, +94, +108, +295, +4.3, +38, +24, +1.3, +9.1, +1.4 nats).
+            before, after = np.asarray(infos.elbo_before), np.asarray(infos.elbo_after)
+            assert np.all(after >= before - config.gate_tolerance), (before, after)
+            assert after[-1] > before[0] + 500.0, (before, after)  # -1936 -> -403 from the identity model
     # Observed with R = I, OR's regression on noisy inputs is badly attenuated
     # (measured 0.270); P-EMBRL, inferring states, gets within 2x of TSR, which
     # sees the true states (measured 0.037 vs 0.026 after 10 steps).
