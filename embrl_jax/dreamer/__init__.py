@@ -42,6 +42,8 @@ from embrl_jax.dreamer.trainer import (
     DreamerTrainer,
     Episode,
     make_dreamer_trainer,
+    actor_policy,
+    rssm_filter,
     run_episode,
     sample_steps,
 )
@@ -67,6 +69,8 @@ __all__ = [
     "percentile_norm_init",
     "percentile_norm_stats",
     "percentile_norm_update",
+    "actor_policy",
+    "rssm_filter",
     "run_episode",
     "sample_steps",
     "steps_from_episodes",

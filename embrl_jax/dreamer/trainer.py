@@ -2,9 +2,10 @@
 
 Each outer step (one ``lax.scan`` iteration)::
 
-    collect trajectories_per_step episodes on the true system: the RSSM
-        posterior filters the observations, the actor samples from its
-        distribution on the posterior state (exploration by the policy itself)
+    collect trajectories_per_step episodes on the true system with
+        rollout.run_policy: the RSSM posterior is the online filter
+        (rssm_filter), the actor samples from its distribution on the
+        posterior state (exploration by the policy itself)
     add them to the replay buffer (whole episodes as arrays)
     make the updates the train ratio has accumulated: floor(env_steps *
         train_ratio / (batch_size * batch_length)) minus those already made
@@ -38,8 +39,10 @@ from embrl_jax import buffer as replay
 from embrl_jax.dreamer import agent as dreamer_agent
 from embrl_jax.dreamer import networks as nets
 from embrl_jax.dreamer.config import DreamerConfig
-from embrl_jax.task import check_task, obs_shape
+from embrl_jax.filters.online import OnlineFilter
 from embrl_jax.metrics import Metrics
+from embrl_jax.rollout import run_policy
+from embrl_jax.task import check_task, obs_shape
 
 
 class Episode(NamedTuple):
@@ -70,19 +73,55 @@ class DreamerTrainer(NamedTuple):
     evaluate: Callable[[jax.Array, DreamerState, int], tuple[jax.Array, jax.Array]]
 
 
-class _EpisodeCarry(NamedTuple):
-    """Carry of ``run_episode``'s scan."""
+def _to_unit(action: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
+    """An environment action in ``[low, high]`` as the networks' action in ``[-1, 1]``."""
+    return 2.0 * (action - low) / (high - low) - 1.0
 
-    state: jax.Array  # (D,) s_t
-    observation: jax.Array  # (O,) o_t
-    latent: nets.Latent  # the posterior state before o_t
-    prev_action: jax.Array  # (A,) a_{t-1}
+
+def rssm_filter(params: nets.Params, env: Any, config: DreamerConfig) -> OnlineFilter:
+    """The world model's posterior as an ``OnlineFilter``: the RSSM state after each observation.
+
+    ``init`` encodes ``o_0`` from the initial latent (``is_first``); ``step``
+    takes the applied environment action ``a_t``, maps it back to ``[-1, 1]``
+    and updates the latent with ``o_{t+1}``; the summary is the actor's input,
+    the latent's features (deterministic state and stochastic sample).
+    """
+    low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
+    zero_action = jnp.zeros(int(env.action_dim))
+
+    def init(key, observation):
+        tokens = nets.encode(params, observation)
+        first = nets.initial_latent(config)
+        return nets.observe_step(key, params, first, zero_action, tokens, jnp.asarray(True), config)[0]
+
+    def step(key, latent, action, observation):
+        tokens = nets.encode(params, observation)
+        unit = _to_unit(action, low, high).astype(zero_action.dtype)
+        return nets.observe_step(key, params, latent, unit, tokens, jnp.asarray(False), config)[0]
+
+    return OnlineFilter(init, step, nets.features)
+
+
+def actor_policy(params: nets.Params, env: Any, config: DreamerConfig, stochastic: bool) -> Callable:
+    """``policy_fn(key, features, t)``: the actor's sample (collection) or mean (evaluation), on the env's scale."""
+    low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
+
+    def policy_fn(key, features, t):
+        del t
+        mean, std = nets.policy_dist(params, features, config)
+        action = mean + std * jax.random.normal(key, mean.shape, mean.dtype) if stochastic else mean
+        return low + 0.5 * (jnp.clip(action, -1.0, 1.0) + 1.0) * (high - low)
+
+    return policy_fn
 
 
 def run_episode(
     key: jax.Array, params: nets.Params, env: Any, config: DreamerConfig, stochastic: bool
 ) -> tuple[Episode, jax.Array]:
     """One episode of the actor on ``env``, acting on the RSSM posterior of the observations.
+
+    ``rollout.run_policy`` with ``rssm_filter`` and ``actor_policy``: the
+    one loop every method runs on the true system.
 
     Args:
       key: PRNG key.
@@ -92,35 +131,13 @@ def run_episode(
       stochastic: sample actions (collection) or take the mean (evaluation).
 
     Returns:
-      ``(Episode, states (T+1, D))``.
+      ``(Episode, states (T+1, D))``, the episode's actions in ``[-1, 1]``.
     """
-    horizon = int(env.horizon)
-    low = jnp.asarray(env.action_low)
-    high = jnp.asarray(env.action_high)
-    key_init, key_obs, key_steps = jax.random.split(key, 3)
-    state0 = env.init(key_init)
-    obs0 = env.observe(key_obs, state0)
-    carry0 = _EpisodeCarry(state0, obs0, nets.initial_latent(config), jnp.zeros(int(env.action_dim)))
-
-    def _step(carry: _EpisodeCarry, inputs):
-        """Filters o_t, acts, and samples s_{t+1}, o_{t+1} and r_t."""
-        key_t, t = inputs
-        key_post, key_act, key_trans, key_observe = jax.random.split(key_t, 4)
-        tokens = nets.encode(params, carry.observation)
-        latent, _ = nets.observe_step(key_post, params, carry.latent, carry.prev_action, tokens, t == 0, config)
-        mean, std = nets.policy_dist(params, nets.features(latent), config)
-        action = mean + std * jax.random.normal(key_act, mean.shape, mean.dtype) if stochastic else mean
-        action = jnp.clip(action, -1.0, 1.0)
-        env_action = (low + 0.5 * (action + 1.0) * (high - low)).astype(carry.state.dtype)
-        nxt = env.transition(key_trans, carry.state, env_action)
-        obs = env.observe(key_observe, nxt)
-        reward = env.reward(carry.state, env_action, nxt)
-        return _EpisodeCarry(nxt, obs, latent, action), (nxt, obs, action, reward)
-
-    steps = (jax.random.split(key_steps, horizon), jnp.arange(horizon, dtype=jnp.int32))
-    _, (states, observations, actions, rewards) = jax.lax.scan(_step, carry0, steps)
-    episode = Episode(jnp.concatenate([obs0[None], observations]), actions, rewards)
-    return episode, jnp.concatenate([state0[None], states])
+    policy = actor_policy(params, env, config, stochastic)
+    ex = run_policy(key, env, policy, rssm_filter(params, env, config))
+    low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
+    actions = jnp.clip(jax.vmap(lambda a: _to_unit(a, low, high))(ex.actions), -1.0, 1.0)
+    return Episode(ex.observations, actions, ex.rewards), ex.states
 
 
 def sample_steps(
