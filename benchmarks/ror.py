@@ -1,4 +1,4 @@
-"""Time per ROR model-learning step beside OR's, on occluded_cartpole (B = 16, T = 100).
+"""Time per ROR model-learning step and PPO call beside OR's, on occluded_cartpole (B = 16, T = 100).
 
     python -m benchmarks.ror [--repeats 5] [--tasks occluded_cartpole,pendulum]
 
@@ -10,7 +10,10 @@ reward fit where the task's reward must be learned (neither fits one on
 occluded_cartpole, whose reward is a function of the observed ``x, theta``).
 Compile time is reported
 separately; run time is the median of interleaved repeats of the jitted step;
-the ratio is ROR's time over OR's in the same run.
+the ratio is ROR's time over OR's in the same run. The PPO row is one
+``ppo_train`` call of ``TrainConfig().ppo`` (20 updates of 64 x 64 model
+steps) inside each learner's model MDP, from the learner's initial model:
+the recurrent MDP steps the LSTM at every model step.
 
 Measured (2 shared x86_64 CPU cores, jax 0.10.2 on cpu, 5 repeats)::
 
@@ -31,6 +34,7 @@ import jax
 
 import envs
 from benchmarks.timing import compile_seconds, interleaved_medians, machine
+from embrl_jax import ppo
 from embrl_jax.learners import make_learner
 from embrl_jax.rollout import random_rollouts
 from embrl_jax.train import TrainConfig
@@ -43,13 +47,16 @@ def time_steps(task: str, repeats: int, batch_size: int = 16, horizon: int = 100
     key = jax.random.key(2)
     compiled, compile_s = {}, {}
     for method in ("or", "ror"):
-        learner = make_learner(env, TrainConfig(method=method))
+        config = TrainConfig(method=method)
+        learner = make_learner(env, config)
         state = learner.init(jax.random.key(1))
         compile_s[method], fn = compile_seconds(jax.jit(learner.step), key, state, batch)
-        compiled[method] = (fn, state)
-    runs = interleaved_medians(
-        {m: (lambda fn=fn, s=s: fn(key, s, batch)) for m, (fn, s) in compiled.items()}, repeats
-    )
+        compiled[method] = (lambda fn=fn, s=state: fn(key, s, batch))
+        policy = ppo.ppo_init(jax.random.key(3), config.ppo, learner.policy_dim, env.action_dim)
+        train_ppo = jax.jit(lambda k, p, s, lr=learner, c=config: ppo.ppo_train(k, p, lr.mdp(s), c.ppo))
+        compile_s[f"{method} ppo"], fn = compile_seconds(train_ppo, key, policy, state)
+        compiled[f"{method} ppo"] = (lambda fn=fn, p=policy, s=state: fn(key, p, s))
+    runs = interleaved_medians(compiled, repeats)
     return {m: (compile_s[m], runs[m]) for m in compiled}
 
 
@@ -61,14 +68,16 @@ def main():
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
     print(f"machine: {machine()}; B = 16, T = 100, 60 optimizer steps per model step, median of {args.repeats}\n")
-    print("| task | method | compile (s) | step (s) | ROR / OR |")
+    print("| task | what | compile (s) | run (s) | ROR / OR |")
     print("|---|---|---|---|---|")
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
         rows = time_steps(task, args.repeats)
-        ratio = rows["ror"][1] / rows["or"][1]
-        for method, (compile_s, run) in rows.items():
+        for name, (compile_s, run) in rows.items():
+            method, _, part = name.partition(" ")
+            what = f"{method} {'PPO call' if part else 'model-learning step'}"
+            ratio = run / rows[name.replace("ror", "or", 1)][1]
             ratio_text = f"{ratio:.1f}" if method == "ror" else "1"
-            print(f"| {task} | {method} | {compile_s:.1f} | {run:.3f} | {ratio_text} |", flush=True)
+            print(f"| {task} | {what} | {compile_s:.1f} | {run:.3f} | {ratio_text} |", flush=True)
 
 
 if __name__ == "__main__":
