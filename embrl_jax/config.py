@@ -122,6 +122,7 @@ class EMConfig:
       prior_steps: the first E-step per batch uses the prior model during the first K model-learning steps (§V-F).
       reward_steps: Adam steps on the reward model per model-learning step, where the reward is learned.
       reward_learning_rate: their step size; 3e-3 fits the reward MLP within those 50 steps.
+      outlier_threshold: E-step filters' gate on the innovation's d^2 (e.g. 25); None (off) is the paper's filter.
 
     How the gates read (our reading of points the paper leaves open): the
     first M-step after an E-step is accepted iff F(q', phi') - F(q, phi) >=
@@ -163,6 +164,7 @@ class EMConfig:
     prior_steps: int = 0
     reward_steps: int = 50
     reward_learning_rate: float = 3e-3
+    outlier_threshold: float | None = None
 
     def __post_init__(self):
         for name, allowed in (
@@ -197,6 +199,7 @@ class EMConfig:
         if _number(self.noise_scale) is None or not 1.0 <= self.noise_scale < math.inf:
             raise ValueError(f"EMConfig.noise_scale must be >= 1 and finite, got {self.noise_scale!r}")
         _widths("EMConfig.hidden", self.hidden)
+        checks.optional_positive_number("EMConfig.outlier_threshold", self.outlier_threshold)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -78,6 +78,8 @@ class EMInfo(NamedTuple):
     q_diag: jax.Array  # (D,) diagonal of the learned Q_phi
     m_loss: jax.Array  # -Q per trajectory per time step at the end
     reward_loss: jax.Array  # reward-model MSE at the end (0 when the reward is known)
+    num_gated: jax.Array  # () int32 observations of the batch the last E-step run gated as outliers
+    # (EMConfig.outlier_threshold; always 0 without it and for the regression steps)
 
 
 class Batch(NamedTuple):
@@ -194,13 +196,14 @@ class EStepOut(NamedTuple):
     elbo: jax.Array  # () ELBO of the selected posterior under the learned model
     elbo_filtered: jax.Array  # () ELBO of the filtered candidate
     elbo_smoothed: jax.Array  # () ELBO of the smoothed candidate (the filtered one's without a smoother)
+    gated: jax.Array  # (T+1,) bool, observations the filter's outlier gate treated as missing (Q leaves them out)
 
 
 def _select(use_smoothed, smoothed, filtered):
     return jax.tree.map(lambda s, f: jnp.where(use_smoothed, s, f), smoothed, filtered)
 
 
-def _gated_choice(select, smoothed, h_s, elbo_s, filtered, h_f, elbo_f) -> EStepOut:
+def _gated_choice(select, smoothed, h_s, elbo_s, filtered, h_f, elbo_f, gated) -> EStepOut:
     """The candidate with the higher ELBO (the smoothed one on ties, or outright when not ``select``)."""
     use_s = jnp.logical_or(~select, elbo_s >= elbo_f)
     return EStepOut(
@@ -210,7 +213,19 @@ def _gated_choice(select, smoothed, h_s, elbo_s, filtered, h_f, elbo_f) -> EStep
         elbo=jnp.where(use_s, elbo_s, elbo_f),
         elbo_filtered=elbo_f,
         elbo_smoothed=elbo_s,
+        gated=gated,
     )
+
+
+def scored_observations(observations: jax.Array, gated: jax.Array) -> jax.Array:
+    """``observations`` with the rows the outlier gate rejected set to NaN (missing): what ``Q`` scores.
+
+    Args:
+      observations: ``(..., T+1, O)`` (or ``(..., T+1, *obs_shape)``).
+      gated: ``(..., T+1)`` bool.
+    """
+    mask = gated.reshape(gated.shape + (1,) * (observations.ndim - gated.ndim))
+    return jnp.where(mask, jnp.nan, observations)
 
 
 def e_step(
@@ -251,14 +266,17 @@ def e_step(
 
 def _gaussian_e_step(key, filter_ssm, model_ssm, observations, actions, config, select, observation_log_prob):
     """EK-EMBRL's E-step: EKF and RTS smoother, closed-form Q and H (§VI-A)."""
-    del key, config, observation_log_prob  # deterministic; Gaussian observation model
-    filt = extended_kalman_filter(filter_ssm, observations, actions)
+    del key, observation_log_prob  # deterministic; Gaussian observation model
+    filt = extended_kalman_filter(filter_ssm, observations, actions, outlier_threshold=config.outlier_threshold)
     smooth = rts_smoother(filt)
-    filt = GaussianPosterior(filt.means, filt.covs, filt.cross_covs, filt.log_likelihood)
+    gated = filt.gated
+    if config.outlier_threshold is not None:
+        observations = scored_observations(observations, gated)
+    filt = GaussianPosterior(filt.means, filt.covs, filt.cross_covs, filt.log_likelihood, filt.num_gated)
     h_f, h_s = gaussian_entropy(filt), gaussian_entropy(smooth)
     elbo_f = gaussian_expected_log_joint(model_ssm, filt, observations, actions) + h_f
     elbo_s = gaussian_expected_log_joint(model_ssm, smooth, observations, actions) + h_s
-    return _gated_choice(select, smooth, h_s, elbo_s, filt, h_f, elbo_f)
+    return _gated_choice(select, smooth, h_s, elbo_s, filt, h_f, elbo_f, gated)
 
 
 def _particle_e_step(key, filter_ssm, model_ssm, observations, actions, config, select, observation_log_prob):
@@ -273,7 +291,10 @@ def _particle_e_step(key, filter_ssm, model_ssm, observations, actions, config, 
         resampling=config.resampling,
         ess_threshold=config.ess_threshold,
         observation_log_prob=observation_log_prob,
+        outlier_threshold=config.outlier_threshold,
     )
+    if config.outlier_threshold is not None:
+        observations = scored_observations(observations, pf.gated)
     traced = ParticlePosterior(trace_ancestors(key_trace, pf, config.num_smoothed))
     if config.entropy_estimator == "marginal":
         h_f = weighted_particle_entropy(pf.particles, pf.log_weights)
@@ -281,11 +302,11 @@ def _particle_e_step(key, filter_ssm, model_ssm, observations, actions, config, 
         h_f = particle_entropy(traced.trajectories, config.entropy_estimator)
     elbo_f = expected_log_joint(model_ssm, traced, observations, actions, observation_log_prob) + h_f
     if config.particle_smoother == "ancestors":
-        return EStepOut(traced, h_f, jnp.asarray(False), elbo_f, elbo_f, elbo_f)
+        return EStepOut(traced, h_f, jnp.asarray(False), elbo_f, elbo_f, elbo_f, pf.gated)
     smooth = ParticlePosterior(backward_simulation_smoother(key_smooth, filter_ssm, pf, actions, config.num_smoothed))
     h_s = particle_entropy(smooth.trajectories, config.entropy_estimator)
     elbo_s = expected_log_joint(model_ssm, smooth, observations, actions, observation_log_prob) + h_s
-    return _gated_choice(select, smooth, h_s, elbo_s, traced, h_f, elbo_f)
+    return _gated_choice(select, smooth, h_s, elbo_s, traced, h_f, elbo_f, pf.gated)
 
 
 _E_STEPS = {"ekf": _gaussian_e_step, "pf": _particle_e_step}  # EMConfig.estimator -> E-step
@@ -465,6 +486,7 @@ class _EMCarry(NamedTuple):
     smoothed: jax.Array  # () sum over iterations of the smoothed fraction
     m_loss: jax.Array  # ()
     means: jax.Array  # (B, T+1, D) posterior means of the last E-step (for the reward model)
+    num_gated: jax.Array  # () int32 observations the last E-step's outlier gate treated as missing
 
 
 def _posterior_means(posterior) -> jax.Array:
@@ -477,17 +499,24 @@ def _active_until(limit: int | None, step: jax.Array) -> jax.Array:
     return jnp.asarray(True) if limit is None else step < limit
 
 
-def _batch_q(dynamics: models.DynamicsParams, posterior, ctx: _Context) -> jax.Array:
+class _Scored(NamedTuple):
+    """What the M-steps of one EM iteration score: the E-step's posteriors and the observations they explain."""
+
+    posterior: Any  # GaussianPosterior or ParticlePosterior, batched (B, ...)
+    observations: jax.Array  # (B, T+1, ...) the batch's, with the rows the outlier gate rejected NaN (missing)
+
+
+def _batch_q(dynamics: models.DynamicsParams, scored: _Scored, ctx: _Context) -> jax.Array:
     """Batch mean of ``Q(q, phi)`` (nats per trajectory) under the learned model."""
     ssm = models.dynamics_ssm(dynamics, ctx.env)
     obs_log_prob = getattr(ctx.env, "observation_log_prob", None)
     one = functools.partial(expected_log_joint, ssm, observation_log_prob=obs_log_prob)
-    return jnp.mean(jax.vmap(one)(posterior, ctx.batch.observations, ctx.batch.actions))
+    return jnp.mean(jax.vmap(one)(scored.posterior, scored.observations, ctx.batch.actions))
 
 
-def _m_loss(dynamics: models.DynamicsParams, posterior, ctx: _Context) -> jax.Array:
+def _m_loss(dynamics: models.DynamicsParams, scored: _Scored, ctx: _Context) -> jax.Array:
     """The M-step's loss: ``-Q`` per trajectory per time step at the projected parameters."""
-    return -_batch_q(_project(dynamics, ctx.config), posterior, ctx) / (ctx.batch.actions.shape[1] + 1)
+    return -_batch_q(_project(dynamics, ctx.config), scored, ctx) / (ctx.batch.actions.shape[1] + 1)
 
 
 def subsample_posterior(key: jax.Array, posterior: ParticlePosterior, num: int) -> ParticlePosterior:
@@ -508,9 +537,10 @@ def subsample_posterior(key: jax.Array, posterior: ParticlePosterior, num: int) 
     return ParticlePosterior(jax.vmap(pick)(keys, trajectories))
 
 
-def _stochastic_m_loss(dynamics: models.DynamicsParams, posterior, ctx: _Context, key: jax.Array) -> jax.Array:
+def _stochastic_m_loss(dynamics: models.DynamicsParams, scored: _Scored, ctx: _Context, key: jax.Array) -> jax.Array:
     """``_m_loss`` on ``EMConfig.m_step_samples`` smoothed trajectories per batch trajectory, drawn with ``key``."""
-    return _m_loss(dynamics, subsample_posterior(key, posterior, ctx.config.m_step_samples), ctx)
+    posterior = subsample_posterior(key, scored.posterior, ctx.config.m_step_samples)
+    return _m_loss(dynamics, scored._replace(posterior=posterior), ctx)
 
 
 def _subsamples(config: EMConfig) -> bool:
@@ -551,8 +581,12 @@ def _run_em_iteration(ctx: _Context, carry: _EMCarry, index: jax.Array, key: jax
     key_e, key_m = jax.random.split(key) if stochastic else (key, None)
     out = _batch_e_step(key_e, carry.dynamics, use_prior, ctx)
     entropy = jnp.mean(out.entropy)
+    observations = ctx.batch.observations
+    if ctx.config.outlier_threshold is not None:
+        observations = scored_observations(observations, out.gated)
+    scored = _Scored(out.posterior, observations)
     m0 = MStepState(carry.dynamics, carry.opt_state, carry.step_scale, jnp.asarray(True), carry.m_loss)
-    loss_fn = functools.partial(_stochastic_m_loss if stochastic else _m_loss, posterior=out.posterior, ctx=ctx)
+    loss_fn = functools.partial(_stochastic_m_loss if stochastic else _m_loss, scored=scored, ctx=ctx)
     # The first M-step is gated on F against the previous iteration's F(q, phi)
     # (elbo_after); iteration 0 has none on this batch and is gated on Q.
     horizon = ctx.batch.actions.shape[1]
@@ -561,7 +595,7 @@ def _run_em_iteration(ctx: _Context, carry: _EMCarry, index: jax.Array, key: jax
         key=key_m,
     )
     if stochastic:  # F(q, phi) on all M trajectories: the next iteration's reference and the step's ELBO
-        m = m._replace(loss=_m_loss(m.dynamics, out.posterior, ctx))
+        m = m._replace(loss=_m_loss(m.dynamics, scored, ctx))
     return _EMCarry(
         dynamics=m.dynamics,
         opt_state=m.opt_state,
@@ -577,6 +611,7 @@ def _run_em_iteration(ctx: _Context, carry: _EMCarry, index: jax.Array, key: jax
         smoothed=carry.smoothed + jnp.mean(out.used_smoothed.astype(carry.smoothed.dtype)),
         m_loss=m.loss,
         means=_posterior_means(out.posterior),
+        num_gated=jnp.sum(out.gated, dtype=jnp.int32),
     )
 
 
@@ -617,6 +652,7 @@ def _initial_carry(state: EMState, batch: Batch) -> _EMCarry:
         smoothed=zero,
         m_loss=zero,
         means=jnp.zeros((num_traj, horizon + 1, state.dynamics.chol_raw.shape[-1]), dtype),
+        num_gated=jnp.zeros((), jnp.int32),
     )
 
 
@@ -678,6 +714,7 @@ def model_learning_step(
         q_diag=jnp.diagonal(models.noise_cov(c.dynamics)),
         m_loss=c.m_loss,
         reward_loss=reward_loss,
+        num_gated=c.num_gated,
     )
     return new_state, info
 
@@ -804,6 +841,7 @@ def regression_step(
         q_diag=jnp.diagonal(models.noise_cov(dynamics)),
         m_loss=loss_fn(dynamics),
         reward_loss=reward_loss,
+        num_gated=jnp.zeros((), jnp.int32),
     )
     return EMState(dynamics, opt_state, reward, reward_opt_state, state.step + 1, state.step_scale), info
 
