@@ -123,7 +123,7 @@ def main(argv=None) -> None:
             )
         cases[native_name] = (4, "4", _brax_native_step_fn("inverted_pendulum", args.num_envs, args.num_steps))
 
-    key = jax.random.PRNGKey(0)
+    key = jax.random.key(0)
     compile_s, compiled = {}, {}
     for name, (_, _, fn) in cases.items():
         compile_s[name], compiled[name] = compile_seconds(fn, key)

@@ -245,7 +245,7 @@ def main():
     actions = rng.normal(size=(args.batch, args.steps, 1))
     observations = np.stack([model.simulate(rng, a)[1] for a in actions])
     exact = np.array([kalman_log_likelihood(model, o, a) for o, a in zip(observations, actions)])
-    inputs = (jax.random.split(jax.random.PRNGKey(0), args.batch), jnp.asarray(observations, dtype),
+    inputs = (jax.random.split(jax.random.key(0), args.batch), jnp.asarray(observations, dtype),
               jnp.asarray(actions, dtype))
 
     jitted = {"embrl_jax": make_embrl(model, args.num_particles, args.num_samples, dtype)}

@@ -160,7 +160,7 @@ def buffer_sample(key: jax.Array, buffer: ReplayBuffer, batch_size: int) -> Pytr
 
     >>> import jax, jax.numpy as jnp
     >>> buf = buffer_add(buffer_init(jnp.zeros(()), capacity=5), jnp.array([1.0, 2.0]))
-    >>> sorted(buffer_sample(jax.random.PRNGKey(0), buf, 2).tolist())
+    >>> sorted(buffer_sample(jax.random.key(0), buf, 2).tolist())
     [1.0, 2.0]
     """
     checks.positive_int("batch_size", batch_size)

@@ -94,7 +94,7 @@ def mdp_from_ssm(
     >>> ssm = GaussianSSM(lambda s, a: s + a, lambda s: s, 0.01 * jnp.eye(1), jnp.eye(1),
     ...                   jnp.zeros(1), jnp.eye(1))
     >>> mdp = mdp_from_ssm(ssm, lambda s, a, s2: -s2[0] ** 2, 10, -jnp.ones(1), jnp.ones(1))
-    >>> mdp.step_fn(jax.random.PRNGKey(0), jnp.zeros(1), jnp.ones(1)).shape
+    >>> mdp.step_fn(jax.random.key(0), jnp.zeros(1), jnp.ones(1)).shape
     (1,)
     """
     init_chol = linalg.cholesky(jnp.asarray(ssm.init_cov))
@@ -138,7 +138,7 @@ def check_mdp(mdp: ModelMDP, state_dim: int, action_dim: int) -> None:
     if checks.is_concrete(mdp.action_low) and checks.is_concrete(mdp.action_high):
         if np.any(np.asarray(mdp.action_low) > np.asarray(mdp.action_high)):
             raise ValueError("mdp.action_low must be <= mdp.action_high elementwise")
-    key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
+    key = jax.eval_shape(lambda: jax.random.key(0))
     state = jax.eval_shape(mdp.init_fn, key)
     if tuple(state.shape) != (state_dim,):
         raise ValueError(

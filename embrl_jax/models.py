@@ -332,7 +332,7 @@ def recurrent_pass(
         return (lstm, consumed), (lstm, consumed, mean)
 
     _, (carries, consumed, means) = jax.lax.scan(_step, (carry0, first), (actions, observations[1:]))
-    carries = jax.tree_util.tree_map(lambda x0, xs: jnp.concatenate([x0[None], xs]), carry0, carries)
+    carries = jax.tree.map(lambda x0, xs: jnp.concatenate([x0[None], xs]), carry0, carries)
     return RecurrentPass(carries, jnp.concatenate([first[None], consumed]), means)
 
 

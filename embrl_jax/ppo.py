@@ -549,7 +549,7 @@ def ppo_init(key: jax.Array, config: PPOConfig, obs_dim: int, action_dim: int) -
       a ``PPOState``.
 
     >>> import jax
-    >>> state = ppo_init(jax.random.PRNGKey(0), PPOConfig(), obs_dim=2, action_dim=1)
+    >>> state = ppo_init(jax.random.key(0), PPOConfig(), obs_dim=2, action_dim=1)
     >>> state.params.policy["params"]["log_std"].shape
     (1,)
     """
@@ -675,7 +675,7 @@ def policy_action(
       ``(..., A)``.
 
     >>> import jax, jax.numpy as jnp
-    >>> state = ppo_init(jax.random.PRNGKey(0), PPOConfig(), obs_dim=2, action_dim=1)
+    >>> state = ppo_init(jax.random.key(0), PPOConfig(), obs_dim=2, action_dim=1)
     >>> policy_action(state, jnp.zeros(2)).shape
     (1,)
     """

@@ -97,7 +97,7 @@ def run_policy(
 
     >>> import jax, envs
     >>> env = envs.make("pendulum", horizon=5)
-    >>> ex = run_policy(jax.random.PRNGKey(0), env, lambda k, x, t: -x[:1], online.ekf(env.true_ssm()))
+    >>> ex = run_policy(jax.random.key(0), env, lambda k, x, t: -x[:1], online.ekf(env.true_ssm()))
     >>> ex.states.shape, ex.actions.shape, ex.beliefs.shape  # beliefs: the EKF's means
     ((6, 2), (5, 1), (6, 2))
     """
@@ -153,7 +153,7 @@ def rollout(
 
     >>> import jax, envs
     >>> env = envs.make("pendulum", horizon=5)
-    >>> traj = rollout(jax.random.PRNGKey(0), env, lambda k, o, t: -o[:1])
+    >>> traj = rollout(jax.random.key(0), env, lambda k, o, t: -o[:1])
     >>> traj.states.shape, traj.actions.shape, traj.rewards.shape
     ((6, 2), (5, 1), (5,))
     """

@@ -148,7 +148,7 @@ def check_task(env: POMDP) -> None:
         raise ValueError("action_low must be <= action_high elementwise")
     if int(env.horizon) < 1:
         raise ValueError(f"horizon must be >= 1, got {env.horizon}")
-    key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
+    key = jax.eval_shape(lambda: jax.random.key(0))
     dtype = jnp.result_type(float)
     state = jax.ShapeDtypeStruct((dim,), dtype)
     action = jax.ShapeDtypeStruct((act_dim,), dtype)

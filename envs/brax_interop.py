@@ -70,7 +70,7 @@ class BraxEnv(brax_env_base.Env):
     >>> from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
     >>> task = envs.make("pendulum")
     >>> env = VmapWrapper(EpisodeWrapper(BraxEnv(task), task.horizon, 1))
-    >>> state = env.reset(jax.random.split(jax.random.PRNGKey(0), 4))
+    >>> state = env.reset(jax.random.split(jax.random.key(0), 4))
     >>> env.step(state, jax.numpy.zeros((4, 1))).obs.shape
     (4, 2)
     """

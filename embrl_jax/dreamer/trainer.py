@@ -233,7 +233,7 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
     >>> import jax, envs
     >>> from embrl_jax.dreamer import make_dreamer_trainer, tiny_config
     >>> trainer = make_dreamer_trainer(envs.make("pendulum"), tiny_config())
-    >>> state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    >>> state = jax.jit(trainer.init)(jax.random.key(0))
     >>> int(state.env_steps), state.buffer.capacity, state.buffer.data.observations.shape
     (0, 8, (8, 101, 2))
 

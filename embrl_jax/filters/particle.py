@@ -420,7 +420,7 @@ def bootstrap_particle_filter(
     >>> ssm = GaussianSSM(lambda s, a: 0.9 * s + a, lambda s: s, 0.1 * jnp.eye(1),
     ...                   jnp.eye(1), jnp.zeros(1), jnp.eye(1))
     >>> result = jax.jit(lambda k, o, a: bootstrap_particle_filter(k, ssm, o, a, 256))(
-    ...     jax.random.PRNGKey(0), jnp.ones((11, 1)), jnp.zeros((10, 1)))
+    ...     jax.random.key(0), jnp.ones((11, 1)), jnp.zeros((10, 1)))
     >>> result.particles.shape, result.ancestors.shape, result.log_likelihood.shape
     ((11, 256, 1), (10, 256), ())
     """
@@ -562,7 +562,7 @@ def pf_step(
     >>> from embrl_jax import GaussianSSM, pf_init, pf_step
     >>> ssm = GaussianSSM(lambda s, a: s + a, lambda s: s, jnp.eye(1), jnp.eye(1),
     ...                   jnp.zeros(1), jnp.eye(1))
-    >>> key_init, key_step = jax.random.split(jax.random.PRNGKey(0))
+    >>> key_init, key_step = jax.random.split(jax.random.key(0))
     >>> belief = jax.jit(lambda k: pf_init(k, ssm, jnp.ones(1), 100))(key_init)
     >>> belief = jax.jit(lambda k, b: pf_step(k, ssm, b, jnp.ones(1), jnp.full(1, 2.0)))(key_step, belief)
     >>> belief.particles.shape, belief.log_weights.shape

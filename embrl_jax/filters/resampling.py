@@ -147,7 +147,7 @@ def systematic(key: jax.Array, log_weights: ArrayLike, num_samples: int) -> jax.
 
     >>> import jax, jax.numpy as jnp
     >>> from embrl_jax.filters.resampling import systematic
-    >>> systematic(jax.random.PRNGKey(0), jnp.log(jnp.array([0.5, 0.25, 0.25])), 4).tolist()
+    >>> systematic(jax.random.key(0), jnp.log(jnp.array([0.5, 0.25, 0.25])), 4).tolist()
     [0, 0, 1, 2]
     """
     num_samples = _check_num_samples(num_samples)
