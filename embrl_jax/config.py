@@ -321,7 +321,7 @@ class TrainConfig:
       eval_episodes: deterministic episodes per evaluation; 8 gives a usable mean at little cost.
       execution_particles: particles of the online PF the policy runs through; 256, as the E-step's.
       execution_filter: the policy's online filter: "default" (the method's own), "pf" or "ekf" (Fig. 1f's TSR).
-      policy_updates: where PPO runs: "outer_step" (after all model steps) or "model_step" (Algorithm 1, line 16).
+      policy_updates: where PPO runs: "model_step" (after each model step, Algorithm 1 line 16) or "outer_step".
       em: model-learning settings, TRAIN_EM by default (its estimator and prior steps follow the method).
       ppo: PPO settings per outer step (warm-started each time), TRAIN_PPO by default.
       dreamer: DreamerV3's settings (method dreamerv3); the real-data budget fields are this config's.
@@ -335,7 +335,13 @@ class TrainConfig:
     for p-embrl, tsr and true-model and an EKF for the EK-EMBRL and PO
     methods; methods that act on observations (or, ror, dreamerv3) take only
     "default". ``policy_updates="model_step"`` runs ``ppo.num_updates /
-    model_steps`` updates after each model-learning step, the same total.
+    model_steps`` updates after each model-learning step, the same total as
+    one call of ``ppo.num_updates`` after all of them (``"outer_step"``).
+    The paper's placement is the default: on pendulum (5 seeds, ``python -m
+    experiments.compare --set policy_updates=...``) it gave TSR 87.7 ± 8.6
+    and P-EMBRL 81.9 ± 9.4 against 83.9 ± 16.9 and 76.5 ± 18.3 with one PPO
+    call per outer step, at the same P-EMBRL wall time (886 s against 883 s;
+    TSR's 162 s against 89 s).
     """
 
     method: str = "p-embrl"
@@ -348,7 +354,7 @@ class TrainConfig:
     eval_episodes: int = 8
     execution_particles: int = 256
     execution_filter: str = "default"
-    policy_updates: str = "outer_step"
+    policy_updates: str = "model_step"
     em: EMConfig = TRAIN_EM
     ppo: PPOConfig = TRAIN_PPO
     dreamer: DreamerConfig = dataclasses.field(default_factory=DreamerConfig)
