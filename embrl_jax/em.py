@@ -28,6 +28,16 @@ always performed" means the first E-step and the first gated M-step always
 run; with no previous F on the batch that M-step is gated on Q (a rejection
 then leaves the model unchanged and ends the batch).
 
+Faults (not in the paper): with ``EMConfig.outlier_threshold`` the E-step's
+filters gate outlying observations, and ``Q`` treats a gated observation as
+missing (``EMInfo.num_gated``). A trajectory whose posterior or ELBO is not
+finite is left out of every batch mean of the iteration (``EMInfo.num_dropped``)
+instead of making them NaN; since the valid set can change between E-steps,
+the F gate then compares means over different trajectories. No step writes a
+non-finite parameter: such a candidate is rejected, gated or not
+(``EMInfo.num_non_finite``); the regression steps drop trajectories with an
+``inf`` and take an optimizer step only where it stays finite.
+
 Also here: prior-assisted E-steps (§V-F), reward-model learning on posterior
 means, and the baselines' model learners (TSR on true states, OR on
 observations) on the same model class and optimizer.
@@ -80,6 +90,9 @@ class EMInfo(NamedTuple):
     reward_loss: jax.Array  # reward-model MSE at the end (0 when the reward is known)
     num_gated: jax.Array  # () int32 observations of the batch the last E-step run gated as outliers
     # (EMConfig.outlier_threshold; always 0 without it and for the regression steps)
+    num_dropped: jax.Array  # () int32 trajectories left out of the batch means: at the last E-step run, those
+    # whose posterior or ELBO was not finite; in a regression step, those with an inf or a non-finite action
+    num_non_finite: jax.Array  # () int32 updates rejected because the candidate (or its loss) was not finite
 
 
 class Batch(NamedTuple):
@@ -168,6 +181,24 @@ def filter_noise(params: models.DynamicsParams, config: EMConfig, step: jax.Arra
     return scale * q
 
 
+def all_finite(tree) -> jax.Array:
+    """``()`` bool: every floating-point entry of ``tree`` is finite."""
+    flags = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+    return functools.reduce(jnp.logical_and, flags, jnp.asarray(True))
+
+
+def finite_trajectories(tree) -> jax.Array:
+    """``(B,)`` bool: trajectory ``b``'s floating-point entries of ``tree`` (leaves batched on axis 0) are finite."""
+    leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+    flags = [jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=-1) for x in leaves]
+    return functools.reduce(jnp.logical_and, flags[1:], flags[0])
+
+
+def _keep_finite(ok: jax.Array, new, old):
+    """``new`` where ``ok`` (``()`` bool), else ``old``, leaf by leaf."""
+    return jax.tree.map(lambda x, y: jnp.where(ok, x, y), new, old)
+
+
 # ---------------------------------------------------------------------------
 # E-step: posteriors and their ELBOs, one trajectory (vmapped by the caller).
 
@@ -204,8 +235,13 @@ def _select(use_smoothed, smoothed, filtered):
 
 
 def _gated_choice(select, smoothed, h_s, elbo_s, filtered, h_f, elbo_f, gated) -> EStepOut:
-    """The candidate with the higher ELBO (the smoothed one on ties, or outright when not ``select``)."""
-    use_s = jnp.logical_or(~select, elbo_s >= elbo_f)
+    """The candidate with the higher ELBO (the smoothed one on ties, or outright when not ``select``).
+
+    Where only one candidate's ELBO is finite (a smoother that carried an
+    overflow backwards), that one is used, whatever ``select`` says.
+    """
+    finite_s, finite_f = jnp.isfinite(elbo_s), jnp.isfinite(elbo_f)
+    use_s = jnp.where(finite_s == finite_f, jnp.logical_or(~select, elbo_s >= elbo_f), finite_s)
     return EStepOut(
         posterior=_select(use_s, smoothed, filtered),
         entropy=jnp.where(use_s, h_s, h_f),
@@ -333,6 +369,7 @@ class MStepInfo(NamedTuple):
     attempted: jax.Array  # () bool, the update was tried (its iteration had not stopped)
     accepted: jax.Array  # () bool
     improvement: jax.Array  # () the gated gain F or Q, nats per trajectory (0 when not attempted)
+    non_finite: jax.Array  # () bool, rejected because the candidate or its loss was not finite
 
 
 def gated_update(
@@ -352,7 +389,7 @@ def gated_update(
     phi)`` (nats per trajectory); with ``reference = F(q_old, phi) - H(q)``
     it is ``Q(q, phi') + H(q) - F(q_old, phi) = F(q, phi') - F(q_old, phi)``,
     the gate of the first M-step after an E-step. Accepted iff ``gain >= -eps``
-    (or the gate is off) and the candidate's loss is finite.
+    (or the gate is off) and the candidate and its loss are finite.
 
     Args:
       state: ``MStepState``.
@@ -389,9 +426,10 @@ def gated_update(
     improvement = (loss - new_loss) * (horizon + 1)  # Q(q, phi') - Q(q, phi)
     if reference is not None:
         improvement = jnp.where(use_reference, -new_loss * (horizon + 1) - reference, improvement)
-    # A non-finite loss at the candidate is rejected even when the gate is off.
-    accept = jnp.isfinite(new_loss) & (~gate_on | (improvement >= -config.gate_tolerance))
-    pick = lambda new, old: jax.tree.map(lambda x, y: jnp.where(accept, x, y), new, old)
+    # A non-finite candidate (or loss there) is rejected even when the gate is off.
+    finite = jnp.isfinite(new_loss) & all_finite(candidate)
+    accept = finite & (~gate_on | (improvement >= -config.gate_tolerance))
+    pick = functools.partial(_keep_finite, accept)
     # Not in the paper: a rejected update halves the step for the next attempt
     # (accepted ones grow it back), so a batch retried later does not repeat
     # the rejected step forever.
@@ -404,7 +442,7 @@ def gated_update(
         loss=jnp.where(accept, new_loss, loss),
         grads=pick(new_grads, grads) if carry_grads else None,
     )
-    return new_state, MStepInfo(jnp.asarray(True), accept, improvement)
+    return new_state, MStepInfo(jnp.asarray(True), accept, improvement, ~finite)
 
 
 def gated_m_steps(
@@ -440,7 +478,7 @@ def gated_m_steps(
     if key is None and state.grads is None:  # the scan carries the loss and gradient at the current phi
         loss, grads = jax.value_and_grad(loss_fn)(state.dynamics)
         state = state._replace(loss=loss, grads=grads)
-    skipped = MStepInfo(jnp.asarray(False), jnp.asarray(False), jnp.zeros((), state.loss.dtype))
+    skipped = MStepInfo(jnp.asarray(False), jnp.asarray(False), jnp.zeros((), state.loss.dtype), jnp.asarray(False))
     update = functools.partial(gated_update, optimizer=optimizer, config=config, gate_on=gate_on, horizon=horizon)
     keys = jax.random.split(jax.random.key(0) if key is None else key, config.m_steps)
 
@@ -486,6 +524,8 @@ class _EMCarry(NamedTuple):
     smoothed: jax.Array  # () sum over iterations of the smoothed fraction
     m_loss: jax.Array  # ()
     means: jax.Array  # (B, T+1, D) posterior means of the last E-step (for the reward model)
+    valid: jax.Array  # (B,) bool, the last E-step's trajectories that entered the batch means
+    non_finite: jax.Array  # () int32 M-step candidates rejected as non-finite
     num_gated: jax.Array  # () int32 observations the last E-step's outlier gate treated as missing
 
 
@@ -500,18 +540,47 @@ def _active_until(limit: int | None, step: jax.Array) -> jax.Array:
 
 
 class _Scored(NamedTuple):
-    """What the M-steps of one EM iteration score: the E-step's posteriors and the observations they explain."""
+    """What the M-steps of one EM iteration score: the E-step's posteriors and the data they explain.
+
+    A trajectory whose posterior or ELBO is not finite is left out
+    (``valid`` False): its posterior is replaced by zeros, its observations
+    by NaN (missing) and its actions by zeros, so that its ``Q`` and the
+    gradient through it stay finite while the batch means ignore it.
+    """
 
     posterior: Any  # GaussianPosterior or ParticlePosterior, batched (B, ...)
     observations: jax.Array  # (B, T+1, ...) the batch's, with the rows the outlier gate rejected NaN (missing)
+    actions: jax.Array  # (B, T, A)
+    valid: jax.Array  # (B,) bool, the trajectory enters the batch means
+
+
+def _masked_mean(values: jax.Array, valid: jax.Array) -> jax.Array:
+    """Mean of ``values (B,)`` over ``valid (B,)`` (0 when none is)."""
+    count = jnp.maximum(jnp.sum(valid), 1).astype(values.dtype)
+    return jnp.sum(jnp.where(valid, values, jnp.zeros_like(values))) / count
+
+
+def _scored(out: EStepOut, ctx: _Context) -> _Scored:
+    """The E-step's output as the M-steps score it: gated rows missing, non-finite trajectories left out."""
+    observations = ctx.batch.observations
+    if ctx.config.outlier_threshold is not None:
+        observations = scored_observations(observations, out.gated)
+    valid = finite_trajectories(out.posterior) & jnp.isfinite(out.elbo)
+
+    def keep(x, fill):
+        mask = valid.reshape(valid.shape + (1,) * (x.ndim - 1))
+        return jnp.where(mask, x, jnp.asarray(fill, x.dtype)) if jnp.issubdtype(x.dtype, jnp.inexact) else x
+
+    posterior = jax.tree.map(lambda x: keep(x, 0.0), out.posterior)
+    return _Scored(posterior, keep(observations, jnp.nan), keep(ctx.batch.actions, 0.0), valid)
 
 
 def _batch_q(dynamics: models.DynamicsParams, scored: _Scored, ctx: _Context) -> jax.Array:
-    """Batch mean of ``Q(q, phi)`` (nats per trajectory) under the learned model."""
+    """Mean of ``Q(q, phi)`` (nats per trajectory) over the batch's valid trajectories, under the learned model."""
     ssm = models.dynamics_ssm(dynamics, ctx.env)
     obs_log_prob = getattr(ctx.env, "observation_log_prob", None)
     one = functools.partial(expected_log_joint, ssm, observation_log_prob=obs_log_prob)
-    return jnp.mean(jax.vmap(one)(scored.posterior, scored.observations, ctx.batch.actions))
+    return _masked_mean(jax.vmap(one)(scored.posterior, scored.observations, scored.actions), scored.valid)
 
 
 def _m_loss(dynamics: models.DynamicsParams, scored: _Scored, ctx: _Context) -> jax.Array:
@@ -580,12 +649,10 @@ def _run_em_iteration(ctx: _Context, carry: _EMCarry, index: jax.Array, key: jax
     stochastic = _subsamples(ctx.config)
     key_e, key_m = jax.random.split(key) if stochastic else (key, None)
     out = _batch_e_step(key_e, carry.dynamics, use_prior, ctx)
-    entropy = jnp.mean(out.entropy)
-    observations = ctx.batch.observations
-    if ctx.config.outlier_threshold is not None:
-        observations = scored_observations(observations, out.gated)
-    scored = _Scored(out.posterior, observations)
-    m0 = MStepState(carry.dynamics, carry.opt_state, carry.step_scale, jnp.asarray(True), carry.m_loss)
+    scored = _scored(out, ctx)
+    entropy = _masked_mean(out.entropy, scored.valid)
+    # With no finite trajectory there is nothing to fit: the M-steps are skipped and the batch ends.
+    m0 = MStepState(carry.dynamics, carry.opt_state, carry.step_scale, jnp.any(scored.valid), carry.m_loss)
     loss_fn = functools.partial(_stochastic_m_loss if stochastic else _m_loss, scored=scored, ctx=ctx)
     # The first M-step is gated on F against the previous iteration's F(q, phi)
     # (elbo_after); iteration 0 has none on this batch and is gated on Q.
@@ -603,14 +670,16 @@ def _run_em_iteration(ctx: _Context, carry: _EMCarry, index: jax.Array, key: jax
         active=info.accepted[0],
         accepted=carry.accepted + jnp.sum(info.accepted.astype(jnp.int32)),
         attempted=carry.attempted + jnp.sum(info.attempted.astype(jnp.int32)),
+        non_finite=carry.non_finite + jnp.sum(info.non_finite.astype(jnp.int32)),
         iterations=carry.iterations + 1,
-        elbo_before=jnp.where(index == 0, jnp.mean(out.elbo), carry.elbo_before),
+        elbo_before=jnp.where(index == 0, _masked_mean(out.elbo, scored.valid), carry.elbo_before),
         # F(q, phi) at the last accepted pair: this iteration's posterior and final phi (m.loss is -Q there),
         # unless its first M-step was rejected (its q' lowered F), which ends the batch at the previous pair.
         elbo_after=jnp.where(info.accepted[0] | (index == 0), -m.loss * (horizon + 1) + entropy, carry.elbo_after),
         smoothed=carry.smoothed + jnp.mean(out.used_smoothed.astype(carry.smoothed.dtype)),
         m_loss=m.loss,
-        means=_posterior_means(out.posterior),
+        means=_posterior_means(scored.posterior),
+        valid=scored.valid,
         num_gated=jnp.sum(out.gated, dtype=jnp.int32),
     )
 
@@ -652,6 +721,8 @@ def _initial_carry(state: EMState, batch: Batch) -> _EMCarry:
         smoothed=zero,
         m_loss=zero,
         means=jnp.zeros((num_traj, horizon + 1, state.dynamics.chol_raw.shape[-1]), dtype),
+        valid=jnp.ones((num_traj,), bool),
+        non_finite=jnp.zeros((), jnp.int32),
         num_gated=jnp.zeros((), jnp.int32),
     )
 
@@ -702,7 +773,7 @@ def model_learning_step(
     reward, reward_opt_state, reward_loss = state.reward, state.reward_opt_state, jnp.zeros((), dtype)
     if not env.reward_known:
         reward, reward_opt_state, reward_loss = fit_reward(
-            key_reward, state.reward, state.reward_opt_state, c.means, batch.actions, batch.rewards, config
+            key_reward, state.reward, state.reward_opt_state, c.means, batch.actions, batch.rewards, config, c.valid
         )
     new_state = EMState(c.dynamics, c.opt_state, reward, reward_opt_state, state.step + 1, c.step_scale)
     info = EMInfo(
@@ -715,12 +786,45 @@ def model_learning_step(
         m_loss=c.m_loss,
         reward_loss=reward_loss,
         num_gated=c.num_gated,
+        num_dropped=jnp.sum(~c.valid, dtype=jnp.int32),
+        num_non_finite=c.non_finite,
     )
     return new_state, info
 
 
-def fit_reward(key, params, opt_state, states, actions, rewards, config: EMConfig):
-    """Adam steps on the reward model's MSE ``(r_t - r(s_t, a_t, s_{t+1}))^2``.
+class _Rows(NamedTuple):
+    """Transitions ``(x_t, a_t, x_{t+1})`` of a batch, the non-finite ones zeroed and masked out."""
+
+    inputs: jax.Array  # (B, T, X) x_t
+    actions: jax.Array  # (B, T, A)
+    targets: jax.Array  # (B, T, X) x_{t+1}
+    valid: jax.Array  # (B, T) bool, all three finite (and the trajectory not left out)
+
+
+def transition_rows(inputs: jax.Array, actions: jax.Array, keep: jax.Array | None = None) -> _Rows:
+    """The transitions of ``inputs (B, T+1, X)`` and ``actions (B, T, A)``, rows with a non-finite entry masked.
+
+    ``keep`` ``(B,)`` bool leaves whole trajectories out. Masked rows are set
+    to zeros, so that a model evaluated on them stays finite (and so does its
+    gradient, which the mask multiplies by zero).
+    """
+    x, nxt = inputs[:, :-1], inputs[:, 1:]
+    finite = lambda v: jnp.all(jnp.isfinite(v), axis=-1)
+    valid = finite(x) & finite(nxt) & finite(actions)
+    if keep is not None:
+        valid = valid & keep[:, None]
+    zero = lambda v: jnp.where(valid[..., None], v, jnp.zeros_like(v))
+    return _Rows(zero(x), zero(actions), zero(nxt), valid)
+
+
+def faulty_trajectories(inputs: jax.Array, actions: jax.Array) -> jax.Array:
+    """``(B,)`` bool: trajectories with an infinite input or a non-finite action (a NaN input is a missing entry)."""
+    flat = lambda v: v.reshape(v.shape[0], -1)
+    return jnp.any(jnp.isinf(flat(inputs)), axis=-1) | ~jnp.all(jnp.isfinite(flat(actions)), axis=-1)
+
+
+def fit_reward(key, params, opt_state, states, actions, rewards, config: EMConfig, valid=None):
+    """Adam steps on the reward model's MSE ``(r_t - r(s_t, a_t, s_{t+1}))^2`` over the finite transitions.
 
     Args:
       key: PRNG key (unused: full-batch steps; kept for a minibatch variant).
@@ -729,25 +833,30 @@ def fit_reward(key, params, opt_state, states, actions, rewards, config: EMConfi
       actions: ``(B, T, A)``.
       rewards: ``(B, T)``.
       config: ``reward_steps``, ``reward_learning_rate``, ``hidden``.
+      valid: optional ``(B,)`` bool, the trajectories to fit (default all);
+        transitions with a non-finite state, action or reward are left out too.
 
     Returns:
-      ``(params, opt_state, final MSE)``.
+      ``(params, opt_state, final MSE)``; an update to non-finite parameters is not taken.
     """
     del key
     optimizer = optax.adam(config.reward_learning_rate)
-    states = jax.lax.stop_gradient(states)
+    rows = transition_rows(jax.lax.stop_gradient(states), actions, valid)
+    rows = rows._replace(valid=rows.valid & jnp.isfinite(rewards))
+    targets = jnp.where(rows.valid, rewards, jnp.zeros_like(rewards))
 
     def loss_fn(p):
-        predict = models.reward_fn(p)
-        pred = jax.vmap(jax.vmap(predict))(states[:, :-1], actions, states[:, 1:])
-        return jnp.mean((pred - rewards) ** 2)
+        pred = jax.vmap(jax.vmap(models.reward_fn(p)))(rows.inputs, rows.actions, rows.targets)
+        count = jnp.maximum(jnp.sum(rows.valid), 1).astype(pred.dtype)
+        return jnp.sum(jnp.where(rows.valid, (pred - targets) ** 2, jnp.zeros_like(pred))) / count
 
     def _step(carry, _):
-        """One reward-model Adam step."""
+        """One reward-model Adam step (kept only if it leaves the parameters finite)."""
         p, o = carry
         loss, grads = jax.value_and_grad(loss_fn)(p)
-        updates, o = optimizer.update(grads, o, p)
-        return (optax.apply_updates(p, updates), o), loss
+        updates, new_o = optimizer.update(grads, o, p)
+        new_p = optax.apply_updates(p, updates)
+        return _keep_finite(all_finite(new_p), (new_p, new_o), (p, o)), loss
 
     (params, opt_state), _ = jax.lax.scan(_step, (params, opt_state), None, length=config.reward_steps)
     return params, opt_state, loss_fn(params)
@@ -757,33 +866,67 @@ def fit_reward(key, params, opt_state, states, actions, rewards, config: EMConfi
 # Baselines: regression on true states (TSR) or observations (OR).
 
 
-def regression_loss(dynamics: models.DynamicsParams, inputs: jax.Array, actions: jax.Array) -> jax.Array:
+def regression_loss(
+    dynamics: models.DynamicsParams, inputs: jax.Array, actions: jax.Array, keep: jax.Array | None = None
+) -> jax.Array:
     """One-step MSE of the mean map plus the Gaussian NLL of ``Q_phi`` on the (stopped) residuals.
 
     The MSE trains ``net`` exactly as the paper's TSR/OR baselines; the NLL
     term fits ``Q_phi`` (needed for PPO in the learned MDP) without changing
-    the mean's gradient.
+    the mean's gradient. Transitions with a non-finite entry (a missing
+    observation, or a residual that overflowed) are left out.
 
     Args:
       dynamics: parameters.
       inputs: ``(B, T+1, X)`` true states (TSR) or observations (OR).
       actions: ``(B, T, A)``.
+      keep: optional ``(B,)`` bool, the trajectories to fit (default all).
 
     Returns:
       ``()``.
     """
     f = models.transition_fn(dynamics)
-    pred = jax.vmap(jax.vmap(f))(inputs[:, :-1], actions)
-    resid = inputs[:, 1:] - pred
-    valid = jnp.all(jnp.isfinite(resid), axis=-1)
+    rows = transition_rows(inputs, actions, keep)
+    pred = jax.vmap(jax.vmap(f))(rows.inputs, rows.actions)
+    resid = rows.targets - pred
+    valid = rows.valid & jnp.all(jnp.isfinite(resid), axis=-1)
     resid = jnp.where(valid[..., None], resid, 0.0)
     count = jnp.maximum(jnp.sum(valid), 1)
     mse = jnp.sum(resid**2) / count / resid.shape[-1]
     chol = models.noise_chol(dynamics)
     z = linalg.solve_lower(chol, jax.lax.stop_gradient(resid).reshape(-1, resid.shape[-1]).T)
     log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)))
-    nll = 0.5 * (jnp.sum(z**2) / count + log_det * jnp.mean(valid))
+    # The log-det's weight is the fraction of present transitions, of the trajectories kept.
+    present = jnp.mean(valid) if keep is None else jnp.sum(valid) / jnp.maximum(jnp.sum(keep) * valid.shape[1], 1)
+    nll = 0.5 * (jnp.sum(z**2) / count + log_det * present)
     return mse + nll / resid.shape[-1]
+
+
+def guarded_adam_steps(loss_fn: Callable, optimizer, init, num_steps: int, project: Callable = lambda p: p):
+    """``num_steps`` optimizer steps on ``loss_fn``, each taken only if its gradient and result are finite.
+
+    Args:
+      loss_fn: ``params -> ()``.
+      optimizer: an optax transformation.
+      init: ``(params, opt_state)``.
+      num_steps: static.
+      project: applied to each candidate (e.g. the noise floor).
+
+    Returns:
+      ``((params, opt_state), accepted (num_steps,) bool)``; a rejected step
+      leaves both as they were.
+    """
+
+    def _step(carry, _):
+        """One optimizer step, kept iff finite."""
+        params, opt_state = carry
+        grads = jax.grad(loss_fn)(params)
+        updates, new_opt_state = optimizer.update(grads, opt_state, params)
+        candidate = project(optax.apply_updates(params, updates))
+        ok = all_finite(grads) & all_finite(candidate)
+        return _keep_finite(ok, (candidate, new_opt_state), carry), ok
+
+    return jax.lax.scan(_step, init, None, length=num_steps)
 
 
 def regression_step(
@@ -810,38 +953,38 @@ def regression_step(
       learn_reward: fit the reward model on ``inputs`` too.
 
     Returns:
-      ``(EMState, EMInfo)`` (ELBO fields are 0).
+      ``(EMState, EMInfo)`` (ELBO fields are 0). Trajectories with an
+      infinite input or a non-finite action are left out (``num_dropped``),
+      rows with a NaN (missing) entry too; an update that would make a
+      parameter non-finite is not taken (``accept_rate`` < 1,
+      ``num_non_finite``).
     """
-    optimizer = _dynamics_optimizer(config)
-    loss_fn = lambda d: regression_loss(_project(d, config), inputs, actions)
-
-    def _step(carry, _):
-        """One regression Adam step."""
-        d, o = carry
-        loss, grads = jax.value_and_grad(loss_fn)(d)
-        updates, o = optimizer.update(grads, o, d)
-        return (_project(optax.apply_updates(d, updates), config), o), loss
-
-    (dynamics, opt_state), _ = jax.lax.scan(
-        _step, (state.dynamics, state.opt_state), None, length=config.em_iterations * config.m_steps
+    keep = ~faulty_trajectories(inputs, actions)
+    loss_fn = lambda d: regression_loss(_project(d, config), inputs, actions, keep)
+    num_steps = config.em_iterations * config.m_steps
+    (dynamics, opt_state), accepted = guarded_adam_steps(
+        loss_fn, _dynamics_optimizer(config), (state.dynamics, state.opt_state), num_steps,
+        functools.partial(_project, config=config),
     )
     dtype = jnp.result_type(dynamics.chol_raw)
     reward, reward_opt_state, reward_loss = state.reward, state.reward_opt_state, jnp.zeros((), dtype)
     if learn_reward:
         reward, reward_opt_state, reward_loss = fit_reward(
-            key, state.reward, state.reward_opt_state, inputs, actions, rewards, config
+            key, state.reward, state.reward_opt_state, inputs, actions, rewards, config, keep
         )
     zero = jnp.zeros((), dtype)
     info = EMInfo(
         elbo_before=zero,
         elbo_after=zero,
-        accept_rate=jnp.ones((), dtype),
+        accept_rate=jnp.mean(accepted.astype(dtype)),
         smoothed_fraction=zero,
         em_iterations_run=jnp.asarray(config.em_iterations, jnp.int32),
         q_diag=jnp.diagonal(models.noise_cov(dynamics)),
         m_loss=loss_fn(dynamics),
         reward_loss=reward_loss,
         num_gated=jnp.zeros((), jnp.int32),
+        num_dropped=jnp.sum(~keep, dtype=jnp.int32),
+        num_non_finite=jnp.sum(~accepted, dtype=jnp.int32),
     )
     return EMState(dynamics, opt_state, reward, reward_opt_state, state.step + 1, state.step_scale), info
 

@@ -108,7 +108,8 @@ def test_accepted_m_steps_never_lower_q_and_a_rejection_stops_and_halves():
     eps = _BIG_STEP.gate_tolerance
     rejected_any = False
     for info, scale, gain in zip(zip(*infos), scales, gains):
-        attempted, accepted, improvement = (np.asarray(x) for x in info)
+        attempted, accepted, improvement, non_finite = (np.asarray(x) for x in info)
+        assert not np.any(non_finite)
         assert np.all(improvement[accepted] >= -eps)
         assert np.all(improvement[attempted & ~accepted] < -eps)
         # The loop stops at the first rejection: attempts are a prefix, all accepted but the last.

@@ -70,3 +70,86 @@ def test_gated_e_step_treats_a_glitch_as_missing(estimator):
     assert int(info.num_gated) == int(info_missing.num_gated) + 2
     for a, b in zip(jax.tree.leaves(got.dynamics), jax.tree.leaves(want.dynamics)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------
+# A guarded batch: non-finite trajectories are left out and counted
+
+
+def _without(batch, index):
+    keep = np.arange(batch.actions.shape[0]) != index
+    return em.Batch(*(x[keep] for x in batch))
+
+
+INF_BATCH = CLEAN._replace(observations=CLEAN.observations.at[1, 7, 0].set(jnp.inf))
+
+
+@pytest.mark.parametrize("gate_updates", [True, False])
+def test_a_non_finite_posterior_is_dropped_not_averaged(gate_updates):
+    # An inf reading without the outlier gate makes trajectory 1's posterior NaN. The
+    # step must leave it out of every batch mean: the same parameters (to float32
+    # rounding) as the step on the other three trajectories, all finite, and counted.
+    config = dataclasses.replace(SMALL, gate_updates=gate_updates)
+    step = _learning_step(config)
+    state = em.em_init(jax.random.key(1), CARTPOLE, config)
+    got, info = step(jax.random.key(2), state, INF_BATCH)
+    want, info_rest = step(jax.random.key(2), state, _without(INF_BATCH, 1))
+    assert _all_finite(got) and _all_finite(info)
+    assert int(info.num_dropped) == 1 and int(info_rest.num_dropped) == 0
+    assert float(info.accept_rate) > 0.0
+    np.testing.assert_allclose(info.elbo_after, info_rest.elbo_after, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(got.dynamics), jax.tree.leaves(want.dynamics)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_an_all_non_finite_batch_changes_nothing():
+    config = SMALL
+    state = em.em_init(jax.random.key(1), CARTPOLE, config)
+    bad = CLEAN._replace(observations=CLEAN.observations.at[:, 3].set(jnp.inf))
+    got, info = _learning_step(config)(jax.random.key(2), state, bad)
+    assert int(info.num_dropped) == B and int(info.em_iterations_run) == 1
+    for a, b in zip(jax.tree.leaves(got.dynamics), jax.tree.leaves(state.dynamics)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_regression_step_drops_faulty_trajectories_and_missing_rows():
+    # TSR/OR: a trajectory with an inf is left out whole (counted); a NaN row is a
+    # missing observation, left out of the loss silently. Both keep every parameter finite.
+    config = dataclasses.replace(SMALL, m_steps=4)
+    state = em.em_init(jax.random.key(1), CARTPOLE, config)
+    rewards = jnp.zeros((B, T))
+    step = jax.jit(lambda s, x, a, r: em.regression_step(jax.random.key(3), s, x, a, r, config, True))
+    faulty = STATES.at[2, 4, 1].set(jnp.inf).at[0, 9].set(jnp.nan)
+    got, info = step(state, faulty, CLEAN.actions, rewards)
+    keep = np.array([True, True, False, True])
+    want, _ = step(state, STATES.at[0, 9].set(jnp.nan)[keep], CLEAN.actions[keep], rewards[keep])
+    assert _all_finite(got) and int(info.num_dropped) == 1 and float(info.accept_rate) == 1.0
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_guarded_steps_reject_a_non_finite_update():
+    # A loss finite at the start and NaN in its gradient after the first step: the
+    # first update is taken, every later one rejected; nothing non-finite is written.
+    config = SMALL
+    dynamics = em.em_init(jax.random.key(4), CARTPOLE, config).dynamics
+    optimizer = em._dynamics_optimizer(config)
+    start = dynamics.chol_raw[0, 0]
+    loss_fn = lambda d: jnp.sum(d.chol_raw**2) * jnp.where(d.chol_raw[0, 0] == start, 1.0, jnp.nan)
+    run = jax.jit(lambda d: em.guarded_adam_steps(loss_fn, optimizer, (d, optimizer.init(d)), 3))
+    (params, _), accepted = run(dynamics)
+    assert np.asarray(accepted).tolist() == [True, False, False]
+    assert _all_finite(params) and not np.array_equal(params.chol_raw, dynamics.chol_raw)
+
+
+def test_a_non_finite_candidate_is_counted():
+    dynamics = em.em_init(jax.random.key(6), CARTPOLE, SMALL).dynamics
+    optimizer = em._dynamics_optimizer(SMALL)
+    start = dynamics.chol_raw[0, 0]
+    loss_fn = lambda d: jnp.sum(d.chol_raw**2) + jnp.where(d.chol_raw[0, 0] == start, 0.0, jnp.nan)
+    m0 = em.MStepState(dynamics, optimizer.init(dynamics), jnp.ones(()), jnp.asarray(True), jnp.zeros(()))
+    for gate_on in (True, False):
+        new, info = em.gated_m_steps(m0, loss_fn, optimizer, SMALL, jnp.asarray(gate_on), T, jnp.zeros(()), False)
+        assert np.asarray(info.non_finite).tolist() == [True, False, False]
+        np.testing.assert_array_equal(new.dynamics.chol_raw, dynamics.chol_raw)
+

@@ -31,7 +31,15 @@ class LearnInfo(NamedTuple):
     """Diagnostics of one model-learning step (scalars)."""
 
     elbo: jax.Array  # batch-mean ELBO after the step (0 for methods without one)
-    accept_rate: jax.Array  # accepted / attempted gated updates (1 for ungated methods)
+    accept_rate: jax.Array  # accepted / attempted (gated or finite-guarded) updates (1 for methods without updates)
+    num_dropped: jax.Array  # () int32 trajectories of the batch left out as non-finite (em.EMInfo.num_dropped)
+    num_gated: jax.Array  # () int32 observations the E-step's outlier gate treated as missing (0 without a filter)
+
+
+def no_faults(elbo: jax.Array, accept_rate: jax.Array) -> LearnInfo:
+    """A ``LearnInfo`` of a step that drops no trajectory and gates no observation."""
+    zero = jnp.zeros((), jnp.int32)
+    return LearnInfo(elbo=elbo, accept_rate=accept_rate, num_dropped=zero, num_gated=zero)
 
 
 class ModelLearner(NamedTuple):
@@ -53,7 +61,9 @@ class ModelLearner(NamedTuple):
 
 def info_from_em(info: em.EMInfo) -> LearnInfo:
     """The loop's diagnostics from an ``EMInfo``."""
-    return LearnInfo(elbo=info.elbo_after, accept_rate=info.accept_rate)
+    return LearnInfo(
+        elbo=info.elbo_after, accept_rate=info.accept_rate, num_dropped=info.num_dropped, num_gated=info.num_gated
+    )
 
 
 def gaussian_mdp(env, known, reward: Callable[[ModelState], RewardFn]) -> Callable[[em.EMState], ModelMDP]:

@@ -46,7 +46,7 @@ def learner(env, ssm: GaussianSSM, execution: Callable[[GaussianSSM], online.Onl
     def step(key: jax.Array, state, batch: TaskTrajectory):
         del key, batch
         one = jnp.ones((), jnp.result_type(float))
-        return state, base.LearnInfo(elbo=jnp.zeros_like(one), accept_rate=one)
+        return state, base.no_faults(jnp.zeros_like(one), one)
 
     return base.ModelLearner(
         init=lambda key: (),

@@ -43,7 +43,9 @@ The LSTM has ``em_config.hidden[0]`` units and the head is OR's network
 no state-space model: ``model_error`` is NaN (``base.no_model_error``), the
 summary estimates no state (``estimates_state=False``) and the ``elbo`` of
 its ``LearnInfo`` is 0 (there is no latent-state posterior; ``accept_rate``
-is 1, no update is gated).
+is the fraction of updates that stayed finite, none is gated on evidence).
+Trajectories with an infinite observation or a non-finite action are left
+out of a step (``num_dropped``), as ``em.regression_step`` does.
 """
 
 from __future__ import annotations
@@ -161,27 +163,29 @@ def recurrent_regression_step(
       ``(RORState, LearnInfo)``.
     """
     config = _optimizer_config(em_config)
-    optimizer = em._dynamics_optimizer(config)
+    keep = ~em.faulty_trajectories(observations, actions)
+    # A faulty trajectory becomes all missing (zero actions): no residual of it enters the loss.
+    mask = keep.reshape(keep.shape + (1,) * (observations.ndim - 1))
+    observations = jnp.where(mask, observations, jnp.nan)
+    actions = jnp.where(keep[:, None, None], actions, jnp.zeros_like(actions))
     loss_fn = lambda p: recurrent_regression_loss(em._project(p, config), observations, actions, fill)
-
-    def _step(carry, _):
-        """One regression optimizer step."""
-        params, opt_state = carry
-        loss, grads = jax.value_and_grad(loss_fn)(params)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return (em._project(optax.apply_updates(params, updates), config), opt_state), loss
-
-    (params, opt_state), _ = jax.lax.scan(
-        _step, (state.model, state.opt_state), None, length=config.em_iterations * config.m_steps
+    (params, opt_state), accepted = em.guarded_adam_steps(
+        loss_fn, em._dynamics_optimizer(config), (state.model, state.opt_state), config.em_iterations * config.m_steps,
+        lambda p: em._project(p, config),
     )
     reward, reward_opt_state = state.reward, state.reward_opt_state
     if learn_reward:
         states = jax.vmap(lambda o, a: mdp_states(params, o, a, fill))(observations, actions)
         reward, reward_opt_state, _ = em.fit_reward(
-            key, state.reward, state.reward_opt_state, states, actions, rewards, config
+            key, state.reward, state.reward_opt_state, states, actions, rewards, config, keep
         )
     dtype = jnp.result_type(params.chol_raw)
-    info = base.LearnInfo(elbo=jnp.zeros((), dtype), accept_rate=jnp.ones((), dtype))
+    info = base.LearnInfo(
+        elbo=jnp.zeros((), dtype),
+        accept_rate=jnp.mean(accepted.astype(dtype)),
+        num_dropped=jnp.sum(~keep, dtype=jnp.int32),
+        num_gated=jnp.zeros((), jnp.int32),
+    )
     return RORState(params, opt_state, reward, reward_opt_state, state.step + 1), info
 
 
