@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
+import numpy as np
 
 
 class Metrics(NamedTuple):
@@ -21,3 +22,6 @@ class Metrics(NamedTuple):
     elbo: jax.Array  # batch-mean ELBO after the last model-learning step (0 for methods without one)
     accept_rate: jax.Array  # mean accepted-update fraction over the outer step's model steps
     ppo_return: jax.Array  # mean episode return inside the learned model in the last PPO update
+    # Faults, summed over the outer step's model-learning steps (0 for loops that do not report them):
+    num_dropped: jax.Array = np.int32(0)  # () int32 batch trajectories left out as non-finite (LearnInfo.num_dropped)
+    num_gated: jax.Array = np.int32(0)  # () int32 observations the E-step's outlier gate treated as missing

@@ -154,6 +154,8 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
             elbo=infos.elbo[-1],
             accept_rate=jnp.mean(infos.accept_rate),
             ppo_return=jnp.nanmean(ppo_info.episode_return[-5:]),
+            num_dropped=jnp.sum(infos.num_dropped),
+            num_gated=jnp.sum(infos.num_gated),
         )
         return new_state, metrics
 

@@ -122,6 +122,33 @@ def test_torn_and_surplus_rows_are_dropped(tmp_path):
         runs.read_metrics(path)
 
 
+def test_a_metrics_file_without_the_fault_columns_reads_and_resumes(tmp_path):
+    # A run folder written before num_dropped/num_gated existed: its rows read with
+    # those cells empty, and truncating it (what a resume does) rewrites the header,
+    # so the rows a resumed run appends match it.
+    path = str(tmp_path / "metrics.csv")
+    old = [c for c in runs.metric_columns() if c not in runs.LATER_COLUMNS]
+    with open(path, "w") as f:
+        f.write(",".join(old) + "\n" + ",".join(["tsr", "0", "1", "20"] + ["0.5"] * (len(old) - 4)) + "\n")
+    rows = runs.read_metrics(path)
+    assert rows[0]["num_dropped"] == "" and rows[0]["eval_return"] == "0.5"
+    runs.truncate_metrics(path, 1)
+    runs.append_metrics(path, runs.metric_rows("tsr", 2, _metrics(1, 1)))
+    assert [r["outer_step"] for r in runs.read_metrics(path)] == ["1", "2"]
+    with open(path, "w") as f:
+        f.write(",".join(old[:-1]) + "\n")
+    with pytest.raises(runs.RunError, match="has columns"):
+        runs.read_metrics(path)
+
+
+def test_fault_warning_names_the_counts_and_first_step():
+    clean = _metrics(2, 3)._replace(num_dropped=np.zeros((2, 3), np.int32), num_gated=np.zeros((2, 3), np.int32))
+    assert driver.fault_warning(clean, 4) is None
+    hit = clean._replace(num_gated=np.array([[0, 2, 0], [0, 0, 1]], np.int32))
+    text = driver.fault_warning(hit, 4)
+    assert "left out 0 non-finite batch trajectories and gated 3 outlying observations in outer steps 5-6" in text
+
+
 def test_curve_is_a_real_plot(tmp_path):
     from matplotlib import image
 

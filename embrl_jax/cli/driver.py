@@ -239,6 +239,22 @@ def _start(plan: Plan, sharding, say) -> tuple[typing.Any, int]:
     return state, step
 
 
+def fault_warning(metrics, first_step: int) -> str | None:
+    """The warning for a chunk's host-side ``Metrics`` (fields ``(S, K)``) with dropped or gated data, else None."""
+    import numpy as np
+
+    dropped, gated = np.asarray(metrics.num_dropped), np.asarray(metrics.num_gated)
+    hit = np.any((dropped > 0) | (gated > 0), axis=0)
+    if not hit.any():
+        return None
+    return (
+        f"embrl: warning: model learning left out {int(dropped.sum())} non-finite batch trajectories and gated "
+        f"{int(gated.sum())} outlying observations in outer steps {first_step + int(np.argmax(hit))}-"
+        f"{first_step + len(hit) - 1} (all seeds); metrics.csv's num_dropped and num_gated record every outer step, "
+        "this warning is not repeated"
+    )
+
+
 def execute(plan: Plan, devices_, keep: int = 3, combined: str | None = None) -> int:
     """Trains a planned run to its ``num_outer_steps`` in checkpointed chunks; returns the exit code.
 
@@ -269,6 +285,7 @@ def execute(plan: Plan, devices_, keep: int = 3, combined: str | None = None) ->
     donate = () if devices_[0].platform == "cpu" else (0,)  # the CPU backend cannot donate buffers
     progress = Progress(config.num_outer_steps, step, enabled=main)
     start_time = last_plot = time.perf_counter()
+    warned = False
     try:
         while step < config.num_outer_steps:
             length = min(run.checkpoint_every, config.num_outer_steps - step)
@@ -280,6 +297,10 @@ def execute(plan: Plan, devices_, keep: int = 3, combined: str | None = None) ->
             checkpoint.save(ckpt_dir, step + length, state, overwrite=True)  # the state first, then its rows
             if main:
                 append_metrics(metrics, metric_rows(config.method, step + 1, host))
+                warning = None if warned else fault_warning(host, step + 1)
+                warned = warned or warning is not None
+                if warning:
+                    say(warning)
             step += length
             if keep and main:  # after the rows: until then the previous checkpoint is the one to resume
                 checkpoint.prune(ckpt_dir, keep)

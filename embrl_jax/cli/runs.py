@@ -299,17 +299,27 @@ def _metrics_text(path: str) -> str:
     return text if text.endswith("\n") else text[: text.rfind("\n") + 1]
 
 
+# Columns added after run folders were first written: a file without them reads with those cells empty
+# (and a resumed run rewrites it with the current header, see truncate_metrics).
+LATER_COLUMNS = ("num_dropped", "num_gated")
+
+
 def read_metrics(path: str) -> list[dict]:
-    """The rows of a ``metrics.csv`` as dicts of strings; RunError for a foreign header or a malformed row."""
+    """The rows of a ``metrics.csv`` as dicts of strings; RunError for a foreign header or a malformed row.
+
+    A file from before ``LATER_COLUMNS`` existed reads with those cells ``""``.
+    """
     reader = csv.reader(io.StringIO(_metrics_text(path)))
     header = next(reader, None)
     rows = [r for r in reader if r]
-    if header != metric_columns():
-        raise RunError(f"{path} has columns {header}, expected {metric_columns()}")
+    columns = metric_columns()
+    older = [c for c in columns if c not in LATER_COLUMNS or c in (header or [])]
+    if header != columns and header != older:
+        raise RunError(f"{path} has columns {header}, expected {columns}")
     bad = [r for r in rows if len(r) != len(header)]
     if bad:
         raise RunError(f"{path} has a malformed row: {','.join(bad[0])}")
-    return [dict(zip(header, r)) for r in rows]
+    return [{c: "" for c in columns} | dict(zip(header, r)) for r in rows]
 
 
 def complete_through(rows: list[dict], num_seeds: int) -> int:
