@@ -73,6 +73,52 @@ def test_gated_e_step_treats_a_glitch_as_missing(estimator):
 
 
 # ---------------------------------------------------------------------------
+# The glitched cart-pole batch of issue 18: the gate makes the learned model ignore two readings
+
+LEARN_STEPS = 5
+
+
+def _held_out_errors(config, batches):
+    """One-step error on held-out true states after ``LEARN_STEPS`` model-learning steps on each batch."""
+    held_states, held = _random_action_batch(jax.random.key(1), 16, CARTPOLE.horizon)
+
+    @jax.jit
+    def learn(batch):
+        def _step(state, key):
+            """One model-learning step on the batch."""
+            return em.model_learning_step(key, state, batch, CARTPOLE, config)
+
+        state, infos = jax.lax.scan(_step, em.em_init(jax.random.key(2), CARTPOLE, config),
+                                    jax.random.split(jax.random.key(3), LEARN_STEPS))
+        return em.one_step_error(state.dynamics, held_states, held.actions), infos
+
+    return [learn(batch) for batch in batches]
+
+
+@pytest.mark.slow
+def test_gate_keeps_ek_embrl_learning_through_glitches():
+    # Issue 18's case at half its size: 8 random-action trajectories (808 readings,
+    # R = 1e-4 I), o[3, 40] = 100 and o[5, 70, 1] = -50, EMConfig(estimator="ekf").
+    # Measured (held-out one-step error on true states after 5 steps): clean 0.2387,
+    # glitched 8.519 without the gate; with it, clean 0.2190 and glitched 0.2204
+    # (gated per step: 31, 2, 2, 2, 2). The gate moves the clean error by 8.3%
+    # because the untrained model's first E-step gates about 30 clean readings (its
+    # predictive S is too small) and the model then fits a little better; the issue's
+    # bound is 10% (the run is deterministic on a CPU, so the 1.7-point margin covers
+    # rounding, not seeds); the glitched/clean ratio bound is 1.5 (measured 0.92).
+    _, clean = _random_action_batch(jax.random.key(0), 8, CARTPOLE.horizon)
+    glitched = clean._replace(observations=clean.observations.at[3, 40].set(100.0).at[5, 70, 1].set(-50.0))
+    plain = em.EMConfig(estimator="ekf")
+    (clean_plain, _), (glitched_plain, _) = _held_out_errors(plain, [clean, glitched])
+    gated = dataclasses.replace(plain, outlier_threshold=GATE)
+    (clean_gated, _), (glitched_gated, infos) = _held_out_errors(gated, [clean, glitched])
+    assert float(glitched_plain) > 10 * float(clean_plain)  # the failure the gate is for
+    assert float(glitched_gated) < 1.5 * float(clean_plain)
+    assert abs(float(clean_gated) / float(clean_plain) - 1.0) < 0.1
+    assert int(infos.num_gated[-1]) >= 2 and int(np.sum(infos.num_dropped)) == 0
+
+
+# ---------------------------------------------------------------------------
 # A guarded batch: non-finite trajectories are left out and counted
 
 
@@ -153,3 +199,37 @@ def test_a_non_finite_candidate_is_counted():
         assert np.asarray(info.non_finite).tolist() == [True, False, False]
         np.testing.assert_array_equal(new.dynamics.chol_raw, dynamics.chol_raw)
 
+
+# ---------------------------------------------------------------------------
+# A whole training run with a glitched sensor
+
+
+@dataclasses.dataclass(frozen=True)
+class _GlitchyPendulum(type(envs.make("pendulum"))):
+    """The pendulum whose sensor returns 100 in every entry with probability ``glitch_rate`` per reading."""
+
+    glitch_rate: float = 0.02
+
+    def observe(self, key, state):
+        key_sensor, key_glitch = jax.random.split(key)
+        observation = super().observe(key_sensor, state)
+        glitch = jax.random.uniform(key_glitch) < self.glitch_rate
+        return jnp.where(glitch, jnp.full_like(observation, 100.0), observation)
+
+
+@pytest.mark.parametrize("outlier_threshold", [GATE, None])
+def test_a_run_with_glitched_episodes_finishes_finite(outlier_threshold):
+    from embrl_jax.train import Metrics, make_train
+    from tests.test_train import TINY
+
+    env = _GlitchyPendulum(horizon=10)
+    em_config = dataclasses.replace(TINY.em, outlier_threshold=outlier_threshold)
+    config = dataclasses.replace(TINY, method="ek-embrl", num_outer_steps=3, buffer_capacity=8, em=em_config)
+    state, metrics = jax.jit(make_train(env, config))(jax.random.key(0))
+    glitches = int(np.sum(np.all(np.asarray(state.buffer.data.observations) == 100.0, axis=-1)))
+    assert glitches >= 1, "the key must glitch at least one collected reading"
+    for name in Metrics._fields:
+        assert np.all(np.isfinite(np.asarray(getattr(metrics, name)))), name
+    assert metrics.num_gated.shape == (3,) and metrics.num_dropped.shape == (3,)
+    if outlier_threshold is not None:
+        assert int(np.sum(metrics.num_gated)) >= 1
