@@ -99,7 +99,7 @@ class EMConfig:
       ess_threshold: the PF resamples when ESS < threshold * N; 1.0 (always) is the bootstrap filter of the paper.
       em_iterations: EM iterations per batch; 3, since the posterior moves little after the first E-steps.
       m_steps: gradient steps per EM iteration; 20 is a partial (generalized EM) M-step the gate rarely rejects.
-      m_step_samples: smoothed trajectories per batch trajectory each particle M-step draws (None: all M, the paper's).
+      m_step_samples: smoothed trajectories per batch trajectory each particle M-step draws (None, or >= M: all M).
       learning_rate: Adam step of the dynamics network; 1e-3, as larger steps overshoot once Q_phi is small.
       noise_learning_rate: Adam step of chol_raw (log-std diagonal); 1e-3, faster settles no better under EM.
       weight_decay: AdamW decay of the dynamics network (MAP-EM); 0, the paper's maximum-likelihood EM.
@@ -181,11 +181,8 @@ class EMConfig:
             checks.positive_int(f"EMConfig.{name}", getattr(self, name))
         for name in ("reward_steps", "prior_steps"):
             checks.int_at_least(f"EMConfig.{name}", getattr(self, name), 0)
-        if self.m_step_samples is not None and checks.positive_int("EMConfig.m_step_samples", self.m_step_samples) > \
-                self.num_smoothed:
-            raise ValueError(
-                f"EMConfig.m_step_samples ({self.m_step_samples}) must not exceed num_smoothed ({self.num_smoothed})"
-            )
+        if self.m_step_samples is not None:
+            checks.positive_int("EMConfig.m_step_samples", self.m_step_samples)
         for name in ("gate_steps", "gate_smoothing_steps"):
             if getattr(self, name) is not None:
                 checks.int_at_least(f"EMConfig.{name}", getattr(self, name), 0)

@@ -72,8 +72,9 @@ def _sample(hint, default):
         return default + "-x"
     if typing.get_origin(hint) is tuple:
         return (3, 5)
-    assert set(typing.get_args(hint)) == {int, type(None)}, hint
-    return 4 if default is None else None
+    inner = set(typing.get_args(hint)) - {type(None)}
+    assert inner in ({int}, {float}) and type(None) in typing.get_args(hint), hint
+    return (4 if inner == {int} else 2.5) if default is None else None
 
 
 @pytest.mark.parametrize("cls, prefix", [(TrainConfig, ""), (em.EMConfig, "em-"), (ppo.PPOConfig, "ppo-")])
@@ -103,6 +104,11 @@ def test_flags_build_the_config_they_name():
     args = cli.command._parser().parse_args(["train", *given])
     config = plans.resolve_fresh(args)[0].config
     assert config.em.gate_steps is None and config.em.gate_updates is False and config.em.hidden == (32, 32)
+    # "none" turns off an optional setting whose default is not None.
+    assert TrainConfig().em.gate_smoothing_steps is not None and TrainConfig().em.m_step_samples is not None
+    args = cli.command._parser().parse_args(["train", "--em-gate-smoothing-steps", "none", "--em-m-step-samples", "none"])
+    config = plans.resolve_fresh(args)[0].config
+    assert config.em.gate_smoothing_steps is None and config.em.m_step_samples is None
 
 
 @pytest.fixture

@@ -103,5 +103,8 @@ def test_subsample_posterior_draws_distinct_paths_of_each_trajectory():
         index = [int(np.argmin(np.abs(np.asarray(paths[b]) - p).sum(axis=(1, 2)))) for p in picked[b]]
         np.testing.assert_array_equal(picked[b], np.asarray(paths[b])[index])  # each is one of row b's paths
         assert len(set(index)) == 3, "drawn without replacement"
-    with pytest.raises(ValueError, match=r"EMConfig.m_step_samples \(40\) must not exceed num_smoothed \(32\)"):
-        em.EMConfig(m_step_samples=40)
+    with pytest.raises(ValueError, match=r"EMConfig.m_step_samples must be a positive int"):
+        em.EMConfig(m_step_samples=0)
+    # As many draws as smoothed trajectories (or more) is the plain M-step on all of them.
+    assert not em._subsamples(em.EMConfig(num_smoothed=4, m_step_samples=8))
+    assert em._subsamples(em.EMConfig(num_smoothed=16, m_step_samples=8))

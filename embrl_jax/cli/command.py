@@ -119,11 +119,12 @@ def _compare(args) -> int:
         sub = os.path.join(out, method)
         if args.resume and os.path.exists(os.path.join(sub, runs.CONFIG)):
             sub_args = parser.parse_args(["train", "--resume", sub])
-            sub_args.num_outer_steps = args.num_outer_steps
+            if hasattr(args, "num_outer_steps"):
+                sub_args.num_outer_steps = args.num_outer_steps
             checked.append(plans.plan_resume(sub, sub_args))
             continue
         sub_args = parser.parse_args(["train", *argv, "--method", method, "--out", sub])
-        if args.num_outer_steps is not None:
+        if hasattr(args, "num_outer_steps"):
             sub_args.num_outer_steps = args.num_outer_steps
         run, _, train = plans.resolve_fresh(sub_args)
         plans.check_out(sub)

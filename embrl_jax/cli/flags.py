@@ -217,4 +217,6 @@ def add_run_flags(parser: argparse.ArgumentParser, with_method: bool) -> None:
         text = "set by --method" if s.path == ("em", "estimator") else docs[prefix].get(s.path[-1], s.path[-1])
         flags = [s.flag, "--outer-steps"] if s.path == ("num_outer_steps",) else [s.flag]
         text = f"{text} (default: {format_value(s.default)})".replace("%", "%%")
-        groups[prefix].add_argument(*flags, dest=s.dest, type=_typed(s.hint), metavar=type_name(s.hint), help=text)
+        # SUPPRESS: a flag left out sets no attribute, so "none" given for an optional setting is told apart.
+        groups[prefix].add_argument(*flags, dest=s.dest, type=_typed(s.hint), metavar=type_name(s.hint), help=text,
+                                    default=argparse.SUPPRESS)

@@ -60,7 +60,7 @@ def resolve_fresh(args):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             raise RunError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     kwargs = _env_kwargs(env_name, args.env_arg)
-    given = {s: getattr(args, s.dest) for s in flags.settings() if getattr(args, s.dest, None) is not None}
+    given = {s: getattr(args, s.dest) for s in flags.settings() if hasattr(args, s.dest)}
     try:
         env = envs.make(env_name, **kwargs)
         config = TrainConfig(method=method)
@@ -121,7 +121,7 @@ def given_flags(args, with_method: bool = True) -> list[tuple[str, typing.Any, t
     if getattr(args, "env_arg", None):
         out.append(("--env-arg", args.env_arg, "env_arg"))
     for s in flags.settings():
-        if getattr(args, s.dest, None) is not None and (with_method or s.path != ("method",)):
+        if hasattr(args, s.dest) and (with_method or s.path != ("method",)):
             out.append((s.flag, getattr(args, s.dest), s.path))
     return out
 
@@ -204,10 +204,11 @@ def plan_resume(directory: str, args) -> driver.Plan:
 
     run = load_run(directory)
     _check_resume_flags(args, run)
-    changed = args.num_outer_steps is not None and args.num_outer_steps != run.config.num_outer_steps
+    outer_steps = getattr(args, "num_outer_steps", None)
+    changed = outer_steps is not None and outer_steps != run.config.num_outer_steps
     if changed:
         try:
-            run = dataclasses.replace(run, config=dataclasses.replace(run.config, num_outer_steps=args.num_outer_steps))
+            run = dataclasses.replace(run, config=dataclasses.replace(run.config, num_outer_steps=outer_steps))
         except ValueError as err:
             raise RunError(_flag_hint(str(err))) from None
     _, train = rebuild(run)
