@@ -15,15 +15,16 @@ the ratio is ROR's time over OR's in the same run. The PPO row is one
 steps) inside each learner's model MDP, from the learner's initial model:
 the recurrent MDP steps the LSTM at every model step.
 
-Measured (2 shared x86_64 CPU cores, jax 0.10.2 on cpu, 5 repeats)::
+Measured (x86_64, 2 cores, jax 0.10.2 on cpu, nothing else running, 3 repeats)::
 
-    | task              | method | compile (s) | step (s) | ROR / OR |
-    | occluded_cartpole | or     | 3.7         | 0.125    | 1        |
-    | occluded_cartpole | ror    | 10.3        | 1.458    | 11.7     |
+    | task              | what                    | compile (s) | run (s) | ROR / OR |
+    | occluded_cartpole | or model-learning step  | 1.7         | 0.051   | 1        |
+    | occluded_cartpole | or PPO call             | 3.5         | 0.574   | 1        |
+    | occluded_cartpole | ror model-learning step | 3.2         | 0.492   | 9.6      |
+    | occluded_cartpole | ror PPO call            | 4.1         | 0.993   | 1.7      |
 
-The LSTM's 100 sequential steps, forward and backward, cost the 12x. A ROR
-step is still well below one P-EMBRL model-learning step on pendulum (about
-7 to 10 s on this machine, README).
+The LSTM's 100 sequential steps, forward and backward, cost the 10x of the
+model step; the recurrent MDP steps the LSTM at every PPO model step.
 """
 
 from __future__ import annotations
