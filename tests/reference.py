@@ -227,3 +227,17 @@ def to_ssm(model: LinearModel, dtype=None):
         init_mean=jnp.asarray(model.m0, dtype),
         init_cov=jnp.asarray(model.P0, dtype),
     )
+
+
+def assert_matches_kalman(filt, post, ref: KalmanReference, rtol: float = 1e-6, atol: float = 1e-9) -> None:
+    """The EKF's filtered and the EKS's smoothed moments (with lag-one covariances) and log-likelihood equal ``ref``.
+
+    The default tolerances: float64 round-off on O(1) quantities is ~1e-13; 1e-6 is the spec.
+    """
+    np.testing.assert_allclose(filt.means, ref.filt_means, rtol=rtol, atol=atol)
+    np.testing.assert_allclose(filt.covs, ref.filt_covs, rtol=rtol, atol=atol)
+    np.testing.assert_allclose(filt.cross_covs, ref.filt_cross, rtol=rtol, atol=atol)
+    np.testing.assert_allclose(post.means, ref.smooth_means, rtol=rtol, atol=atol)
+    np.testing.assert_allclose(post.covs, ref.smooth_covs, rtol=rtol, atol=atol)
+    np.testing.assert_allclose(post.cross_covs, ref.smooth_cross, rtol=rtol, atol=atol)
+    np.testing.assert_allclose(post.log_likelihood, ref.log_likelihood, rtol=rtol)

@@ -39,15 +39,8 @@ def test_filter_and_smoother_match_numpy_reference(x64, seed):
     ssm = reference.to_ssm(model)
     filt = jax.jit(lambda o, a: extended_kalman_filter(ssm, o, a))(observations, actions)
     post = jax.jit(lambda o, a: extended_kalman_smoother(ssm, o, a))(observations, actions)
-    rtol, atol = 1e-6, 1e-9  # float64 round-off on O(1) quantities is ~1e-13; 1e-6 is the spec
-    np.testing.assert_allclose(filt.means, ref.filt_means, rtol=rtol, atol=atol)
-    np.testing.assert_allclose(filt.covs, ref.filt_covs, rtol=rtol, atol=atol)
-    np.testing.assert_allclose(filt.cross_covs, ref.filt_cross, rtol=rtol, atol=atol)
-    np.testing.assert_allclose(post.means, ref.smooth_means, rtol=rtol, atol=atol)
-    np.testing.assert_allclose(post.covs, ref.smooth_covs, rtol=rtol, atol=atol)
-    np.testing.assert_allclose(post.cross_covs, ref.smooth_cross, rtol=rtol, atol=atol)
-    np.testing.assert_allclose(filt.log_likelihood, ref.log_likelihood, rtol=rtol)
-    np.testing.assert_allclose(post.log_likelihood, ref.log_likelihood, rtol=rtol)
+    reference.assert_matches_kalman(filt, post, ref)
+    np.testing.assert_allclose(filt.log_likelihood, ref.log_likelihood, rtol=1e-6)
 
 
 def test_log_likelihood_matches_joint_gaussian(x64):

@@ -137,14 +137,7 @@ def _linear_filter_smoother(model: reference.LinearModel, observations, actions,
 def _assert_matches_reference(model, observations, actions, expected_observations, threshold):
     ref = reference.kalman_reference(model, expected_observations, actions)
     filt, post = _linear_filter_smoother(model, observations, actions, threshold)
-    rtol, atol = 1e-6, 1e-9  # as tests/filters/test_kalman.py: float64 round-off is ~1e-13
-    np.testing.assert_allclose(filt.means, ref.filt_means, rtol=rtol, atol=atol)
-    np.testing.assert_allclose(filt.covs, ref.filt_covs, rtol=rtol, atol=atol)
-    np.testing.assert_allclose(filt.cross_covs, ref.filt_cross, rtol=rtol, atol=atol)
-    np.testing.assert_allclose(post.means, ref.smooth_means, rtol=rtol, atol=atol)
-    np.testing.assert_allclose(post.covs, ref.smooth_covs, rtol=rtol, atol=atol)
-    np.testing.assert_allclose(post.cross_covs, ref.smooth_cross, rtol=rtol, atol=atol)
-    np.testing.assert_allclose(post.log_likelihood, ref.log_likelihood, rtol=rtol)
+    reference.assert_matches_kalman(filt, post, ref)
     return filt, post
 
 
