@@ -480,7 +480,7 @@ def gated_m_steps(
         state = state._replace(loss=loss, grads=grads)
     skipped = MStepInfo(jnp.asarray(False), jnp.asarray(False), jnp.zeros((), state.loss.dtype), jnp.asarray(False))
     update = functools.partial(gated_update, optimizer=optimizer, config=config, gate_on=gate_on, horizon=horizon)
-    keys = jax.random.split(jax.random.key(0) if key is None else key, config.m_steps)
+    keys = None if key is None else jax.random.split(key, config.m_steps)  # None: no draws to scan over
 
     def _m_step(carry: MStepState, inputs):
         """One gated update (skipped once the iteration has stopped)."""
