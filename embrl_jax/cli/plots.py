@@ -43,16 +43,10 @@ def load_curve(directory: str) -> Curve:
     return Curve(run.config.method, run.env, steps, table)
 
 
-def plot_curves(curves: list[Curve], path: str) -> None:
-    """Draws learning curves: mean evaluation return vs environment steps, 95% t-interval band."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(5.0, 3.4), dpi=150, layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.subplots()
+def draw_curves(ax, curves: list[Curve], colors: list[str] | None = None) -> None:
+    """Draws each curve on a matplotlib ``ax``: mean return over seeds, 95% t-interval band (``colors``: one each)."""
     for i, curve in enumerate(curves):
-        color = f"C{i % 10}"
+        color = colors[i] if colors is not None else f"C{i % 10}"
         if curve.returns.shape[1] == 0:
             ax.plot([], [], color=color, label=f"{curve.label} (no data yet)")
             continue
@@ -62,6 +56,17 @@ def plot_curves(curves: list[Curve], path: str) -> None:
         ax.plot(curve.env_steps, mean, color=color, lw=1.8, marker="o" if len(mean) == 1 else None, ms=3, label=label)
         if seeds > 1:
             ax.fill_between(curve.env_steps, mean - half, mean + half, color=color, alpha=0.2, lw=0)
+
+
+def plot_curves(curves: list[Curve], path: str) -> None:
+    """Draws learning curves: mean evaluation return vs environment steps, 95% t-interval band."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(5.0, 3.4), dpi=150, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    draw_curves(ax, curves)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("evaluation return")
     ax.set_title(f"{', '.join(dict.fromkeys(c.env for c in curves))}: mean and 95% t-interval over seeds", fontsize=9)
