@@ -65,7 +65,7 @@ def resolve_fresh(args):
         env = envs.make(env_name, **kwargs)
         config = TrainConfig(method=method)
         top = {s.path[0]: v for s, v in given.items() if len(s.path) == 1 and s.path != ("method",)}
-        for name in ("em", "ppo"):
+        for name in dict.fromkeys(s.path[0] for s in given if len(s.path) == 2):  # em, ppo, dreamer
             inner = {s.path[1]: v for s, v in given.items() if s.path[0] == name and len(s.path) == 2}
             if inner:
                 top[name] = dataclasses.replace(getattr(config, name), **inner)
