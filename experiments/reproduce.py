@@ -397,8 +397,15 @@ def finished_runs(runs_root: str, name: str, panel: Panel, env, seeds: int, conf
 
 
 def summary_rows(name: str, panel: Panel, done: list[Finished], random: float) -> list[dict]:
-    """One ``SUMMARY_COLUMNS`` row per finished method (normalized columns empty without TSR)."""
+    """One ``SUMMARY_COLUMNS`` row per finished method.
+
+    The normalized columns are empty without a finished TSR run, and where
+    TSR's mean is not above the random return (the ratio would then invert
+    the methods' order).
+    """
     tsr = next((f.curve.returns[:, -1] for f in done if f.method == "tsr"), None)
+    if tsr is not None and not tsr.mean() > random:
+        tsr = None
     rows = []
     for f in done:
         finals = f.curve.returns[:, -1]

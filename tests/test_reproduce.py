@@ -121,6 +121,18 @@ def test_fig1f_writes_its_results_and_resumes(tmp_path, capsys):
     assert _snapshot(root) == before
 
 
+@pytest.mark.parametrize("name, method", [("fig1f", "tsr"), ("fig1f", "ek-embrl-1"), ("fig1f", "or"), ("fig1a", "dreamerv3")])
+def test_train_flags_give_the_config_asked_for(name, method):
+    """What ``embrl train`` makes of the flags reproduce passes is the config it compares run folders with."""
+    from embrl_jax.cli import command, plans
+
+    overrides = reproduce.parse_settings(["em.hidden=8,8", "ppo.num_updates=5", "dreamer.deter=8", "batch_size=4"])
+    config = reproduce.method_config(reproduce.PANELS[name], method, overrides, 3)
+    argv = ["train", "--env", reproduce.PANELS[name].task, "--method", method, *reproduce._train_flags(config)]
+    assert plans.resolve_fresh(command._parser().parse_args(argv))[0].config == config
+    assert (config.num_outer_steps, config.dreamer.deter, config.em.hidden) == (3, 8, (8, 8))
+
+
 def _finished(method, finals, steps=(100.0, 200.0)):
     from embrl_jax.cli.plots import Curve
 
@@ -140,6 +152,8 @@ def test_summary_rows_normalize_by_tsr():
     assert math.isclose(score, 25.0 / 80.0) and low < score < high
     (alone,) = reproduce.summary_rows("fig1a", panel, done[1:], 10.0)
     assert alone["normalized"] == "" and alone["wall_s"] == 12.5
+    below = reproduce.summary_rows("fig1a", panel, done, 95.0)  # TSR's mean 90 is below this "random" return
+    assert [r["normalized"] for r in below] == ["", ""]
 
 
 def test_fieller_interval_brackets_the_score_and_opens_without_a_margin():
