@@ -11,7 +11,6 @@ import pytest
 import envs
 from embrl_jax import em, linalg
 from embrl_jax.filters.kalman import ekf_init, ekf_step
-from embrl_jax.dreamer import tiny_config
 from embrl_jax.learners import LEARNERS, METHODS, TRAINERS, make_learner
 from embrl_jax.train import TrainConfig, make_trainer
 from tests.em_learning import dataset
@@ -27,23 +26,6 @@ def test_table_has_the_papers_methods():
     assert not set(LEARNERS) & set(TRAINERS)
 
 
-@pytest.mark.slow
-def test_dreamerv3_runs_in_the_shared_loop_contract():
-    """DreamerV3 through make_trainer: the shared budget from TrainConfig, the same Metrics, a checkpointable state."""
-    env = envs.make("pendulum", horizon=10)
-    config = dataclasses.replace(TINY, method="dreamerv3", num_outer_steps=2, dreamer=tiny_config(num_outer_steps=7))
-    trainer = make_trainer(env, config)
-    state, metrics = jax.jit(trainer.train)(jax.random.key(0))
-    assert metrics.eval_return.shape == (config.num_outer_steps,)  # TrainConfig's budget, not the nested 7
-    np.testing.assert_array_equal(metrics.env_steps, [20, 40])  # 2 episodes of 10 steps per outer step
-    assert np.all(np.isfinite(np.asarray(metrics.eval_return)))
-    assert np.all(np.isnan(np.asarray(metrics.model_error)))  # no state-space model
-    returns, _ = jax.jit(lambda k, s: trainer.evaluate(k, s, 3))(jax.random.key(1), state)
-    assert returns.shape == (3,)
-    with pytest.raises(ValueError, match="method 'dreamerv3' acts on observations"):
-        make_trainer(env, dataclasses.replace(config, execution_filter="ekf"))
-
-
 def _env(method):
     return envs.make("occluded_cartpole", horizon=10) if method in PRIOR else envs.make("pendulum", horizon=10)
 
@@ -53,10 +35,15 @@ def _changed(a, b) -> bool:
 
 
 # p-embrl's loop is exercised by tests/test_train.py (fast tier); the other
-# methods' runs are part of the full suite only (one compilation each).
+# methods' runs are part of the full suite only (one compilation each, 10-25 s).
+# ek-embrl-2 and po-2 are ek-embrl-1's and po-1's programs with the other prior
+# model: that they use prior_ssm(2) is checked below, without a loop of their own.
+SAME_PROGRAM = ("ek-embrl-2", "po-2")
+
+
 @pytest.mark.parametrize(
     "method",
-    [pytest.param(m, marks=pytest.mark.slow) for m in LEARNERS if m != "p-embrl"],
+    [pytest.param(m, marks=pytest.mark.slow) for m in LEARNERS if m != "p-embrl" and m not in SAME_PROGRAM],
 )
 def test_every_method_runs_and_does_its_part(method):
     env = _env(method)
@@ -83,7 +70,7 @@ def cartpole():
 
 
 @pytest.mark.slow
-def test_ek_embrl_k_first_e_step_uses_the_prior(cartpole):
+def test_ek_embrl_k_first_e_step_uses_the_prior(cartpole, monkeypatch):
     env, data = cartpole
     config = dataclasses.replace(TINY, method="ek-embrl-1")
     assert config.em_config.estimator == "ekf" and config.em_config.prior_steps > 0
@@ -102,6 +89,13 @@ def test_ek_embrl_k_first_e_step_uses_the_prior(cartpole):
     via_learner, with_prior, no_prior = steps(jax.random.key(3))
     chex.assert_trees_all_equal(via_learner, with_prior)
     assert _changed(via_learner, no_prior)
+    # ek-embrl-k (and po-k) build their learner from prior_ssm(k): the same program with the other prior.
+    requested = []
+    real = type(env).prior_ssm
+    monkeypatch.setattr(type(env), "prior_ssm", lambda self, k: requested.append(k) or real(self, k))
+    for method in ("ek-embrl-1", "ek-embrl-2", "po-1", "po-2"):
+        make_learner(env, dataclasses.replace(TINY, method=method))
+    assert requested == [1, 2, 1, 2]
 
 
 def test_po_trains_in_and_filters_with_the_prior_model(cartpole):

@@ -13,6 +13,7 @@ from embrl_jax import checkpoint, em, models, ppo
 from embrl_jax.learners import make_learner, regression, ror
 from embrl_jax.rollout import random_rollouts, run_policy
 from embrl_jax.train import TrainConfig, make_train, make_trainer
+from tests.compiling import optimized_jit
 from tests.test_train import TINY
 
 RTINY = dataclasses.replace(TINY, method="ror")
@@ -202,6 +203,7 @@ def test_landmark_observations_are_encoded_for_both_baselines(method):
     learner = make_learner(env, dataclasses.replace(TINY, method=method))
     features = env.encoded_obs_dim
     assert learner.policy_dim == (features if method == "or" else 2 * CELL + features)
+    ppo_config = dataclasses.replace(TINY.ppo, num_updates=1)
 
     @jax.jit
     def run(key):
@@ -212,9 +214,13 @@ def test_landmark_observations_are_encoded_for_both_baselines(method):
         x0 = mdp.init_fn(key_mdp)
         x1 = mdp.step_fn(key_mdp, x0, jnp.zeros(env.action_dim))
         ex = run_policy(key_run, env, lambda k, x, t: jnp.zeros(3), learner.online_filter(state))
-        return state, x1, mdp.reward_fn(x0, jnp.zeros(3), x1), ex
+        # PPO in the learned model on the encoded inputs (what the training loop does next).
+        policy = ppo.ppo_init(key_init, ppo_config, learner.policy_dim, env.action_dim)
+        _, info = ppo.ppo_train(key_mdp, policy, mdp, ppo_config)
+        return state, x1, mdp.reward_fn(x0, jnp.zeros(3), x1), ex, info
 
-    state, x1, reward, ex = run(jax.random.key(0))
+    state, x1, reward, ex, info = run(jax.random.key(0))
+    chex.assert_tree_all_finite(info.total_loss)
     assert not np.all(np.isfinite(ex.observations))  # the raw observations have NaN padding
     assert x1.shape == (learner.policy_dim,) and np.isfinite(reward)
     assert ex.beliefs.shape == (env.horizon + 1, learner.policy_dim) and np.all(np.isfinite(ex.beliefs))
@@ -278,7 +284,7 @@ def test_ror_predicts_occluded_cartpole_further_ahead_than_or():
 
             return jax.lax.scan(_model_step, learner.init(key), jax.random.split(key, 30))[0]
 
-        state = jax.jit(fit)(jax.random.key(2))
+        state = optimized_jit(fit)(jax.random.key(2))  # execution-bound: 30 s at XLA's quick level, 16 s here
         if method == "ror":
             means = jax.vmap(lambda o, a: _ror_open_loop(state.model, o, a, fill))(
                 held_out.observations, held_out.actions
@@ -290,13 +296,3 @@ def test_ror_predicts_occluded_cartpole_further_ahead_than_or():
     # ahead), ROR 0.0022 (3.0e-4, 0.0067): OR has no velocities, ROR infers them from the history.
     assert errors["ror"].mean() < 0.3 * errors["or"].mean(), errors
     assert errors["ror"][-1] < errors["or"][-1], errors
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("method", ["or", "ror"])
-def test_trains_on_landmark_nav(method):
-    env = envs.make("landmark_nav", horizon=10)
-    _, metrics = jax.jit(make_train(env, dataclasses.replace(TINY, method=method, num_outer_steps=1)))(
-        jax.random.key(0)
-    )
-    assert np.all(np.isfinite(metrics.eval_return)) and np.all(np.isfinite(metrics.ppo_return))

@@ -1,4 +1,4 @@
-"""The DreamerV3 loop: vmapped over seeds under jit, its metrics, its state, its config checks."""
+"""The DreamerV3 loop through the method table: vmapped over seeds under jit, its metrics, its state, its config checks."""
 
 import dataclasses
 
@@ -10,20 +10,26 @@ import pytest
 import envs
 from embrl_jax import buffer as replay
 from embrl_jax.dreamer import DreamerConfig, Episode, make_dreamer_trainer, sample_steps, tiny_config
-from embrl_jax.train import Metrics
+from embrl_jax.train import Metrics, TrainConfig, make_trainer
 
 _HORIZON = 10
 
 pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m 'not slow') does not
 
 
+# Through the method table, as `embrl train --method dreamerv3` runs it: the
+# real-data budget is TrainConfig's (every method shares it), not the nested
+# config's 7 outer steps of 5 episodes, so the loop is tiny_config()'s.
+SHARED = TrainConfig(method="dreamerv3", num_outer_steps=2, trajectories_per_step=1, eval_episodes=2,
+                     dreamer=tiny_config(num_outer_steps=7, trajectories_per_step=5))  # fmt: skip
+
+
 @pytest.fixture(scope="module")
 def trained():
     env = envs.make("pendulum", horizon=_HORIZON)
-    config = tiny_config()
-    trainer = make_dreamer_trainer(env, config)
+    trainer = make_trainer(env, SHARED)
     state, metrics = jax.jit(jax.vmap(trainer.train))(jax.random.split(jax.random.PRNGKey(0), 2))
-    return config, trainer, state, metrics
+    return SHARED, trainer, state, metrics
 
 
 def test_vmapped_train_runs_on_two_seeds(trained):
@@ -59,6 +65,11 @@ def test_evaluate_returns_one_return_per_episode(trained):
     returns, estimation_error = jax.jit(trainer.evaluate, static_argnums=2)(jax.random.PRNGKey(1), one, 3)
     assert returns.shape == (3,) and np.all(np.isfinite(returns))
     assert estimation_error.shape == () and np.isnan(estimation_error)
+
+
+def test_the_table_entry_acts_on_observations_only():
+    with pytest.raises(ValueError, match="method 'dreamerv3' acts on observations"):
+        make_trainer(envs.make("pendulum", horizon=_HORIZON), dataclasses.replace(SHARED, execution_filter="ekf"))
 
 
 @pytest.mark.parametrize(
