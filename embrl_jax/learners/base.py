@@ -16,6 +16,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from embrl_jax import em, models
 from embrl_jax.filters import online
@@ -34,6 +35,9 @@ class LearnInfo(NamedTuple):
     accept_rate: jax.Array  # accepted / attempted (gated or finite-guarded) updates (1 for methods without updates)
     num_dropped: jax.Array  # () int32 trajectories of the batch left out as non-finite (em.EMInfo.num_dropped)
     num_gated: jax.Array  # () int32 observations the E-step's outlier gate treated as missing (0 without a filter)
+    # () fraction of batch trajectories whose M-steps used the smoothed posterior, not the filtered one
+    # (em.EMInfo.smoothed_fraction; 0 for the regression learners, NaN for learners without an E-step)
+    smoothed_fraction: jax.Array = np.float32(np.nan)
 
 
 def no_faults(elbo: jax.Array, accept_rate: jax.Array) -> LearnInfo:
@@ -62,7 +66,11 @@ class ModelLearner(NamedTuple):
 def info_from_em(info: em.EMInfo) -> LearnInfo:
     """The loop's diagnostics from an ``EMInfo``."""
     return LearnInfo(
-        elbo=info.elbo_after, accept_rate=info.accept_rate, num_dropped=info.num_dropped, num_gated=info.num_gated
+        elbo=info.elbo_after,
+        accept_rate=info.accept_rate,
+        num_dropped=info.num_dropped,
+        num_gated=info.num_gated,
+        smoothed_fraction=info.smoothed_fraction,
     )
 
 
