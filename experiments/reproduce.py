@@ -28,7 +28,8 @@ folders: ``metrics/<method>.csv`` (the run's metrics.csv), ``summary.csv``
 (``SUMMARY_COLUMNS``: per method the final evaluation return over seeds,
 mean with its 95% Student-t half-width, median, min and max, the normalized
 score (method - random) / (TSR - random) with its 95% Fieller interval, the
-wall time and machine), ``figure.png`` (evaluation return against real
+wall time of the invocations that trained it, compilation included, from
+the run folder's ``sessions.json``, and the machine), ``figure.png`` (evaluation return against real
 environment steps, mean and 95% t-interval over seeds, the random policy's
 return dashed) and ``setup.json`` (the commands, the code's commit, the
 settings of every method, the random return). ``fig1`` also writes
@@ -60,7 +61,15 @@ import sys
 import time
 import typing
 
+import jax
 import numpy as np
+
+import envs
+from benchmarks.timing import machine as describe_machine
+from embrl_jax import cli, rollout
+from embrl_jax.cli import flags, plots, runs
+from embrl_jax.stats import mean_interval, t_quantile
+from embrl_jax.train import TrainConfig
 
 SEEDS = 5  # the issue's minimum on a 2-core CPU; the paper runs 30 (--seeds 30, for a GPU)
 RANDOM_KEY, RANDOM_EPISODES = 123, 64  # as experiments.compare
@@ -133,8 +142,6 @@ def normalized_score(values, tsr, random: float) -> tuple[float, float, float]:
     >>> round(score, 3), round(low, 3), round(high, 3)
     (0.5, 0.244, 0.821)
     """
-    from embrl_jax.stats import t_quantile
-
     values, tsr = np.asarray(values, np.float64), np.asarray(tsr, np.float64)
     a, b = values.mean() - random, tsr.mean() - random
     score = float(a / b) if b != 0 else math.nan
@@ -154,15 +161,11 @@ def normalized_score(values, tsr, random: float) -> tuple[float, float, float]:
 
 
 def _hints() -> dict:
-    from embrl_jax.cli import flags
-
     return {".".join(s.path): s.hint for s in flags.settings()}
 
 
 def parse_settings(pairs: list[str]) -> dict:
     """``["em.m_step_samples=8", ...]`` -> ``{"em.m_step_samples": 8}``, typed by the fields' annotations."""
-    from embrl_jax.cli import flags
-
     hints, out = _hints(), {}
     for pair in pairs:
         name, sep, text = pair.partition("=")
@@ -177,8 +180,6 @@ def parse_settings(pairs: list[str]) -> dict:
 
 def parse_env_args(task: str, pairs: list[str]) -> dict:
     """``["horizon=10"]`` -> ``{"horizon": 10}``, typed by the task's annotations."""
-    from embrl_jax.cli import flags, runs
-
     types_, out = runs.env_field_types(task), {}
     for pair in pairs:
         name, sep, text = pair.partition("=")
@@ -196,8 +197,6 @@ def method_config(panel: Panel, method: str, overrides: dict, outer_steps: int |
 
     As ``embrl train`` records it: ``em`` carries the estimator the method implies.
     """
-    from embrl_jax.train import TrainConfig
-
     merged = {**panel.settings, **panel.method_settings.get(method, {}), **overrides}
     top = {k: v for k, v in merged.items() if "." not in k}
     if outer_steps is not None:
@@ -216,8 +215,6 @@ def method_config(panel: Panel, method: str, overrides: dict, outer_steps: int |
 
 def setting_values(config) -> dict:
     """``{FIELD: value}`` of every setting of ``config``, from the flags' table."""
-    from embrl_jax.cli import flags
-
     out = {}
     for s in flags.settings():
         value = config
@@ -229,9 +226,6 @@ def setting_values(config) -> dict:
 
 def changed_settings(config) -> list[str]:
     """``FIELD=VALUE`` of each setting that differs from ``TrainConfig(method=config.method)``'s."""
-    from embrl_jax.cli import flags
-    from embrl_jax.train import TrainConfig
-
     base = TrainConfig(method=config.method)
     base = setting_values(dataclasses.replace(base, em=base.em_config))
     return [f"{k}={flags.format_value(v)}" for k, v in setting_values(config).items() if v != base[k]]
@@ -239,8 +233,6 @@ def changed_settings(config) -> list[str]:
 
 def _train_flags(config) -> list[str]:
     """``embrl train`` flags that give ``config`` (the method's estimator and the method itself left out)."""
-    from embrl_jax.cli import flags
-
     argv, hints = [], {".".join(s.path): s.flag for s in flags.settings()}
     for pair in changed_settings(config):
         name, _, text = pair.partition("=")
@@ -254,8 +246,6 @@ def _train_flags(config) -> list[str]:
 
 def _differences(directory: str, task: str, env, seeds: int, config) -> list[str]:
     """What differs between a run folder and the run asked for (outer steps aside: a resume may change them)."""
-    from embrl_jax.cli import runs
-
     try:
         stored = runs.read_run(directory)
     except ValueError as err:  # RunError, or the config classes' validation
@@ -281,16 +271,12 @@ def _sessions(directory: str) -> list[dict]:
 
 
 def _write_sessions(directory: str, sessions: list[dict]) -> None:
-    from embrl_jax.cli import runs
-
     os.makedirs(directory, exist_ok=True)
     runs.write_json(os.path.join(directory, SESSIONS), {"sessions": sessions})
 
 
 def _close_killed(directory: str, sessions: list[dict]) -> list[dict]:
     """A session that never recorded its end was killed: it counts up to metrics.csv's last write."""
-    from embrl_jax.cli import runs
-
     metrics = os.path.join(directory, runs.METRICS)
     for s in sessions:
         if s.get("seconds") is None:
@@ -301,12 +287,8 @@ def _close_killed(directory: str, sessions: list[dict]) -> list[dict]:
 
 def machine() -> str:
     """``benchmarks.timing.machine()``, with the accelerator's name where there is one."""
-    import jax
-
-    from benchmarks.timing import machine as describe
-
     device = jax.devices()[0]
-    return describe() if device.platform == "cpu" else f"{describe()}, {device.device_kind}"
+    return describe_machine() if device.platform == "cpu" else f"{describe_machine()}, {device.device_kind}"
 
 
 def commit() -> str | None:
@@ -320,17 +302,12 @@ def commit() -> str | None:
 
 
 def _done_steps(directory: str, seeds: int) -> int:
-    from embrl_jax.cli import runs
-
     path = os.path.join(directory, runs.METRICS)
     return runs.complete_through(runs.read_metrics(path), seeds) if os.path.exists(path) else 0
 
 
 def run_method(directory: str, task: str, env_args: dict, env, seeds: int, config) -> tuple[int, str]:
     """Trains (or continues, or keeps) one method's run folder; ``(exit code, what happened)``."""
-    from embrl_jax import cli
-    from embrl_jax.cli import runs
-
     fresh = not os.path.isfile(os.path.join(directory, runs.CONFIG))
     if not fresh:
         diff = _differences(directory, task, env, seeds, config)
@@ -341,7 +318,7 @@ def run_method(directory: str, task: str, env_args: dict, env, seeds: int, confi
             return 0, "kept"
         argv = ["train", "--resume", directory, "--num-outer-steps", str(config.num_outer_steps)]
     else:
-        constants = [item for k, v in env_args.items() for item in ("--env-arg", f"{k}={_text(v)}")]
+        constants = [item for k, v in env_args.items() for item in ("--env-arg", f"{k}={flags.format_value(v)}")]
         argv = ["train", "--env", task, *constants, "--seeds", str(seeds), "--method", config.method,
                 *_train_flags(config), "--out", directory]
     sessions = _close_killed(directory, _sessions(directory))
@@ -353,12 +330,6 @@ def run_method(directory: str, task: str, env_args: dict, env, seeds: int, confi
     session.update(seconds=time.time() - start, to_step=_done_steps(directory, seeds), exit_code=code)
     _write_sessions(directory, [*sessions, session])
     return code, "trained" if fresh else "resumed"
-
-
-def _text(value) -> str:
-    from embrl_jax.cli import flags
-
-    return flags.format_value(value)
 
 
 # ------------------------------------------------------------------ results
@@ -374,8 +345,6 @@ class Finished(typing.NamedTuple):
 
 def finished_runs(runs_root: str, name: str, panel: Panel, env, seeds: int, configs: dict) -> list[Finished]:
     """The panel's run folders that match the settings asked for and have every outer step (table order)."""
-    from embrl_jax.cli import plots, runs
-
     out = []
     for method in panel.methods:
         directory = os.path.join(runs_root, name, method)
@@ -427,8 +396,6 @@ def summary_rows(name: str, panel: Panel, done: list[Finished], random: float) -
 
 def interval(values) -> tuple[float, float]:
     """Mean and 95% Student-t half-width over seeds (NaN half-width for one seed)."""
-    from embrl_jax.stats import mean_interval
-
     mean, half = mean_interval(values)
     return float(mean), (float(half) if len(values) > 1 else math.nan)
 
@@ -450,8 +417,6 @@ def write_summary(path: str, rows: list[dict]) -> None:
 
 def draw_panel(ax, panel: Panel, done: list[Finished], random: float) -> None:
     """One panel: each method's return against real environment steps (mean, 95% band), random dashed."""
-    from embrl_jax.cli import plots
-
     plots.draw_curves(ax, [f.curve._replace(label=f.method) for f in done], [COLORS.get(f.method, "k") for f in done])
     ax.axhline(random, color="0.5", ls="--", lw=1.0, label="random")
     ax.set_title(panel.title, fontsize=9)
@@ -487,8 +452,6 @@ def plot_panels(panels: list[tuple[Panel, list[Finished], float]], path: str) ->
 
 def write_panel(out: str, name: str, panel: Panel, done: list[Finished], random: float, record: dict) -> list[dict]:
     """``OUT/<panel>/``: metrics/<method>.csv, summary.csv, figure.png, setup.json; returns the summary rows."""
-    from embrl_jax.cli import runs
-
     folder = os.path.join(out, name)
     metrics = os.path.join(folder, "metrics")
     os.makedirs(metrics, exist_ok=True)
@@ -519,11 +482,6 @@ def _record(folder: str, setup: dict, command: str) -> dict:
 
 def random_return(runs_root: str, name: str, env) -> float:
     """The random policy's return on a panel's task (cached beside its run folders for the same constants)."""
-    import jax
-
-    from embrl_jax import rollout
-    from embrl_jax.cli import runs
-
     path = os.path.join(runs_root, name, "random.json")
     spec = {"env_constants": runs.env_constants(env), "key": RANDOM_KEY, "episodes": RANDOM_EPISODES}
     try:
@@ -572,8 +530,6 @@ def _selected(args, names: list[str]) -> dict[str, tuple[str, ...]]:
 
 def run_panel(args, name: str, methods: tuple[str, ...], overrides: dict, out: str, command: str):
     """Trains the panel's selected methods and rewrites its results after each; ``(exit code, panel results)``."""
-    import envs
-
     panel = PANELS[name]
     env_args = parse_env_args(panel.task, args.env_arg)
     env = envs.make(panel.task, **env_args)
@@ -581,7 +537,7 @@ def run_panel(args, name: str, methods: tuple[str, ...], overrides: dict, out: s
     changed = {m: changed_settings(c) for m, c in configs.items()}
     shared = [pair for pair in changed[panel.methods[0]] if all(pair in c for c in changed.values())]
     setup = {
-        "entry": name, "task": panel.task, "env_args": {k: _text(v) for k, v in env_args.items()},
+        "entry": name, "task": panel.task, "env_args": {k: flags.format_value(v) for k, v in env_args.items()},
         "seeds": args.seeds, "settings": shared,
         "method_settings": {m: [pair for pair in c if pair not in shared] for m, c in changed.items()},
         "random_return": {"key": RANDOM_KEY, "episodes": RANDOM_EPISODES},
@@ -589,16 +545,22 @@ def run_panel(args, name: str, methods: tuple[str, ...], overrides: dict, out: s
     random = random_return(args.runs, name, env)
     setup["random_return"]["value"] = random
     record = _record(os.path.join(out, name), setup, command)
-    code = 0
+
+    def refresh():
+        """The results folder rewritten from the finished run folders."""
+        done = finished_runs(args.runs, name, panel, env, args.seeds, configs)
+        return done, write_panel(out, name, panel, done, random, record)
+
+    code, written = 0, None
     for method in methods:
         directory = os.path.join(args.runs, name, method)
         code, what = run_method(directory, panel.task, env_args, env, args.seeds, configs[method])
         print(f"reproduce: {name} {method}: {what} ({directory})", flush=True)
         if code:
             break
-        write_panel(out, name, panel, finished_runs(args.runs, name, panel, env, args.seeds, configs), random, record)
-    done = finished_runs(args.runs, name, panel, env, args.seeds, configs)
-    rows = write_panel(out, name, panel, done, random, record)
+        if what != "kept":
+            written = refresh()
+    done, rows = written or refresh()
     return code, (panel, done, random, rows)
 
 
@@ -619,8 +581,6 @@ def main(argv=None) -> int:
         if code:
             return code
     if args.entry in FIGURES:
-        from embrl_jax.cli import runs
-
         folder = os.path.join(out, args.entry)
         write_summary(os.path.join(folder, "summary.csv"), [r for *_, rows in panels for r in rows])
         plot_panels([p[:3] for p in panels], os.path.join(folder, "figure.png"))

@@ -67,9 +67,10 @@ def _check_results(panel, root):
     assert (row["entry"], row["task"], row["method"], row["seeds"], row["outer_steps"], row["env_steps"]) == (
         "fig1f", "occluded_cartpole", "tsr", "2", "2", "20",
     )  # fmt: skip
-    finals = [float(m["eval_return"]) for m in runs.read_metrics(str(root / "tsr" / "metrics.csv")) if m["outer_step"] == "2"]
-    np.testing.assert_allclose([float(row["final_mean"]), float(row["final_ci95"])], reproduce.interval(finals), rtol=1e-5)
-    np.testing.assert_allclose([float(row["final_min"]), float(row["final_max"])], [min(finals), max(finals)], rtol=1e-5)
+    metrics = runs.read_metrics(str(root / "tsr" / "metrics.csv"))
+    finals = [float(m["eval_return"]) for m in metrics if m["outer_step"] == "2"]
+    got = [float(row[c]) for c in ("final_mean", "final_ci95", "final_min", "final_max")]
+    np.testing.assert_allclose(got, [*reproduce.interval(finals), min(finals), max(finals)], rtol=1e-5)
     assert row["normalized"] == "1" and row["normalized_low"] == "" and float(row["random_return"]) != 0
     assert float(row["wall_s"]) > 0 and "cpu" in row["machine"]
     from matplotlib import image
@@ -121,7 +122,9 @@ def test_fig1f_writes_its_results_and_resumes(tmp_path, capsys):
     assert _snapshot(root) == before
 
 
-@pytest.mark.parametrize("name, method", [("fig1f", "tsr"), ("fig1f", "ek-embrl-1"), ("fig1f", "or"), ("fig1a", "dreamerv3")])
+@pytest.mark.parametrize(
+    "name, method", [("fig1f", "tsr"), ("fig1f", "ek-embrl-1"), ("fig1f", "or"), ("fig1a", "dreamerv3")]
+)
 def test_train_flags_give_the_config_asked_for(name, method):
     """What ``embrl train`` makes of the flags reproduce passes is the config it compares run folders with."""
     from embrl_jax.cli import command, plans
@@ -173,15 +176,13 @@ def test_five_panels_share_one_legend(tmp_path):
     panels = []
     for i, name in enumerate(reproduce.FIGURES["fig1"]):
         panel = reproduce.PANELS[name]
-        done = [
-            reproduce.Finished(m, "", Curve(m, panel.task, np.arange(1, 4) * 100.0, np.arange(6.0).reshape(2, 3) + j), 1.0, "")
-            for j, m in enumerate(panel.methods)
-        ]
+        curves = [Curve(m, panel.task, np.arange(1, 4) * 100.0, np.arange(6.0).reshape(2, 3) + j) for j, m in
+                  enumerate(panel.methods)]
+        done = [reproduce.Finished(c.label, "", c, 1.0, "") for c in curves]
         panels.append((panel, done, -1.0 - i))
     reproduce.plot_panels(panels, str(tmp_path / "fig.png"))
     pixels = image.imread(str(tmp_path / "fig.png"))
     assert pixels.shape[1] > 4 * pixels.shape[0]  # five panels in a row
     assert "ek-embrl" not in reproduce.PANELS["fig1d"].methods
-    assert {m for name in reproduce.FIGURES["fig1"] for m in reproduce.PANELS[name].methods} == set(reproduce.COLORS) - {
-        "ek-embrl-1", "ek-embrl-2", "po-1", "po-2",
-    }  # fmt: skip
+    shown = {m for name in reproduce.FIGURES["fig1"] for m in reproduce.PANELS[name].methods}
+    assert shown == set(reproduce.COLORS) - {"ek-embrl-1", "ek-embrl-2", "po-1", "po-2"}
