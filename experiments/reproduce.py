@@ -589,7 +589,7 @@ def main(argv=None) -> int:
         runs.write_json(os.path.join(folder, "setup.json"), _record(folder, setup, command))
     for *_, rows in panels:
         for r in rows:
-            print(", ".join(f"{c}={_cell(r[c])}" for c in SUMMARY_COLUMNS[2:16]), flush=True)
+            print(f"{r['entry']} " + ", ".join(f"{c}={_cell(r[c])}" for c in SUMMARY_COLUMNS[2:16]), flush=True)
     return code
 
 
