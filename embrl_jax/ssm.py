@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from embrl_jax import linalg
+from embrl_jax import checks, linalg
 
 TransitionFn = Callable[[jax.Array, jax.Array], jax.Array]
 ObservationFn = Callable[[jax.Array], jax.Array]
@@ -105,20 +105,53 @@ def check_ssm(ssm: GaussianSSM, action_dim: int | None = None, check_observation
             )
 
 
+def check_values(name: str, values, allow_infinite: bool = False, allow_nan: bool = True) -> None:
+    """``ValueError`` naming the first entry of ``values`` that is infinite (or NaN, unless allowed).
+
+    Only arrays with a value now are checked (a tracer inside ``jit`` passes):
+    the public functions catch a bad array a user hands them, at no cost to a
+    compiled program. A NaN observation means "not observed" (DESIGN.md); an
+    infinite one is a sensor fault, which the filters' ``outlier_threshold``
+    treats as missing and which otherwise turns every estimate into NaN.
+    """
+    if not checks.is_concrete(values):
+        return
+    x = np.asarray(values)
+    if not np.issubdtype(x.dtype, np.floating):
+        return
+    bad = ~np.isfinite(x) if not allow_nan else np.isinf(x)
+    if allow_infinite:
+        bad = bad & ~np.isinf(x)
+    if not np.any(bad):
+        return
+    where = tuple(int(i) for i in np.argwhere(bad)[0])
+    kind = "inf" if np.isinf(x[where]) else "NaN"
+    hint = "; mark a missing reading NaN, or gate faulty ones with outlier_threshold" if kind == "inf" and allow_nan else ""
+    count = int(np.sum(bad))
+    raise ValueError(f"{name} must be finite{' or NaN' if allow_nan else ''}: {name}{list(where)} is {kind} "
+                     f"({count} bad {'entry' if count == 1 else 'entries'}){hint}")
+
+
 def check_trajectory(
     ssm: GaussianSSM,
     observations,
     actions,
     check_observation: bool = True,
+    allow_infinite: bool = False,
 ) -> None:
-    """Checks model and data shapes together; raises ``ValueError`` naming the problem.
+    """Checks model and data together; raises ``ValueError`` naming the problem.
+
+    Shapes always; values where the arrays have them (outside ``jit``): an
+    infinite observation is an error unless ``allow_infinite`` (a filter with
+    an ``outlier_threshold`` gates it), and actions must be finite.
 
     Args:
       ssm: the model.
       observations: ``(T+1, O)`` (with ``check_observation=False`` any
-        ``(T+1, ...)``).
+        ``(T+1, ...)``, whose values are not checked).
       actions: ``(T, A)``.
       check_observation: see ``check_ssm``.
+      allow_infinite: accept infinite observations.
     """
     obs_shape = _shape(observations)
     act_shape = _shape(actions)
@@ -139,6 +172,8 @@ def check_trajectory(
                 f"observations must have shape (T+1, {obs_dim}) to match observation_cov "
                 f"{_shape(ssm.observation_cov)}, got {obs_shape}"
             )
+        check_values("observations", observations, allow_infinite=allow_infinite)
+    check_values("actions", actions, allow_nan=False)
 
 
 class Trajectory(NamedTuple):

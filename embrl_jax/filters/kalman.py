@@ -64,6 +64,7 @@ from embrl_jax.ssm import (
     GaussianSSM,
     check_ssm,
     check_trajectory,
+    check_values,
     masked_observation_cov,
     missing_log_norm,
     observation_mask,
@@ -202,6 +203,14 @@ def _common_dtype(ssm: GaussianSSM, *arrays):
     return jnp.result_type(ssm.init_mean, ssm.init_cov, ssm.transition_cov, ssm.observation_cov, *arrays)
 
 
+def _check_step(ssm: GaussianSSM, belief: GaussianBelief | None, action, observation, outlier_threshold) -> None:
+    """Shapes, and (outside ``jit``) values: ``ssm.check_values`` on the observation and the action."""
+    _check_step_shapes(ssm, belief, action, observation)
+    check_values("observation", observation, allow_infinite=outlier_threshold is not None)
+    if action is not None:
+        check_values("action", action, allow_nan=False)
+
+
 def _check_step_shapes(ssm: GaussianSSM, belief: GaussianBelief | None, action, observation) -> None:
     dim = ssm.state_dim
     if belief is not None and (tuple(np.shape(belief.mean)) != (dim,) or tuple(np.shape(belief.cov)) != (dim, dim)):
@@ -230,7 +239,7 @@ def ekf_init(ssm: GaussianSSM, observation: ArrayLike, outlier_threshold: float 
     """
     outlier_threshold = _check_outlier_threshold(outlier_threshold)
     check_ssm(ssm)
-    _check_step_shapes(ssm, None, None, observation)
+    _check_step(ssm, None, None, observation, outlier_threshold)
     dtype = _common_dtype(ssm, observation)
     mean, cov, _, _, _ = _update(
         ssm,
@@ -274,7 +283,7 @@ def ekf_step(
     1.8
     """
     outlier_threshold = _check_outlier_threshold(outlier_threshold)
-    _check_step_shapes(ssm, belief, action, observation)
+    _check_step(ssm, belief, action, observation, outlier_threshold)
     dtype = _common_dtype(ssm, belief.mean, observation)
     belief = GaussianBelief(jnp.asarray(belief.mean, dtype), jnp.asarray(belief.cov, dtype))
     return _ekf_step(ssm, belief, jnp.asarray(action), jnp.asarray(observation, dtype), outlier_threshold).belief
@@ -318,7 +327,7 @@ def extended_kalman_filter(
     (1, [False, False, False, True, False, False])
     """
     outlier_threshold = _check_outlier_threshold(outlier_threshold)
-    check_trajectory(ssm, observations, actions)
+    check_trajectory(ssm, observations, actions, allow_infinite=outlier_threshold is not None)
     dtype = _common_dtype(ssm, observations)
     observations = jnp.asarray(observations, dtype)
     actions = jnp.asarray(actions)

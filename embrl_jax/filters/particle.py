@@ -109,6 +109,7 @@ from embrl_jax.ssm import (
     GaussianSSM,
     check_ssm,
     check_trajectory,
+    check_values,
     masked_observation_cov,
     missing_log_norm,
     observation_mask,
@@ -428,7 +429,8 @@ def bootstrap_particle_filter(
     ess_threshold = _check_filter_options(resampling, ess_threshold, observation_log_prob)
     outlier_threshold = _check_outlier_threshold(outlier_threshold, observation_log_prob)
     custom = observation_log_prob is not None
-    check_trajectory(ssm, observations, actions, check_observation=not custom)
+    check_trajectory(ssm, observations, actions, check_observation=not custom,
+                     allow_infinite=outlier_threshold is not None)
     dtype = _filter_dtype(ssm, observations, custom)
     ssm = _cast(ssm, dtype, custom)
     observations = jnp.asarray(observations, dtype) if not custom else jnp.asarray(observations)
@@ -477,9 +479,12 @@ def _check_belief(ssm: GaussianSSM, belief: ParticleBelief) -> None:
         )
 
 
-def _check_observation(ssm: GaussianSSM, observation, custom: bool) -> None:
-    if not custom and tuple(np.shape(observation)) != (ssm.obs_dim,):
+def _check_observation(ssm: GaussianSSM, observation, custom: bool, outlier_threshold: float | None) -> None:
+    if custom:
+        return
+    if tuple(np.shape(observation)) != (ssm.obs_dim,):
         raise ValueError(f"observation must have shape ({ssm.obs_dim},), got {tuple(np.shape(observation))}")
+    check_values("observation", observation, allow_infinite=outlier_threshold is not None)
 
 
 def pf_init(
@@ -514,7 +519,7 @@ def pf_init(
     outlier_threshold = _check_outlier_threshold(outlier_threshold, observation_log_prob)
     custom = observation_log_prob is not None
     check_ssm(ssm, check_observation=not custom)
-    _check_observation(ssm, observation, custom)
+    _check_observation(ssm, observation, custom, outlier_threshold)
     dtype = _filter_dtype(ssm, observation, custom)
     ssm = _cast(ssm, dtype, custom)
     observation = jnp.asarray(observation, dtype) if not custom else jnp.asarray(observation)
@@ -573,9 +578,10 @@ def pf_step(
     custom = observation_log_prob is not None
     if len(np.shape(action)) != 1:
         raise ValueError(f"action must have shape (A,), got {tuple(np.shape(action))}")
+    check_values("action", action, allow_nan=False)
     check_ssm(ssm, action_dim=np.shape(action)[0], check_observation=not custom)
     _check_belief(ssm, belief)
-    _check_observation(ssm, observation, custom)
+    _check_observation(ssm, observation, custom, outlier_threshold)
     dtype = _filter_dtype(ssm, observation, custom)
     ssm = _cast(ssm, dtype, custom)
     observation = jnp.asarray(observation, dtype) if not custom else jnp.asarray(observation)

@@ -191,3 +191,27 @@ def test_online_bad_input(lin_ssm):
         ekf_step(ssm, belief, jnp.zeros(1), jnp.zeros(3))
     with pytest.raises(ValueError, match="belief must have mean"):
         ekf_step(ssm, GaussianBelief(jnp.zeros(2), jnp.eye(2)), jnp.zeros(1), jnp.zeros(2))
+
+
+def test_infinite_readings_and_non_finite_actions_are_errors_outside_jit(lin_ssm):
+    # A NaN reading is "missing" (DESIGN.md); an infinite one is a fault that would
+    # turn every estimate into NaN, so the public functions refuse it unless an
+    # outlier_threshold gates it (tests/filters/test_outliers.py runs that case).
+    ssm, observations, actions = lin_ssm
+    observations, actions = jnp.asarray(observations), jnp.asarray(actions)
+    inf_reading = observations.at[4, 1].set(jnp.inf)
+    nan_action = actions.at[2, 0].set(jnp.nan)
+    belief = ekf_init(ssm, observations[0])
+    cases = [
+        (lambda: extended_kalman_filter(ssm, inf_reading, actions), r"observations\[4, 1\] is inf \(1 bad entry\)"),
+        (lambda: extended_kalman_smoother(ssm, inf_reading.at[0, 0].set(-jnp.inf), actions), r"observations\[0, 0\] is inf \(2 bad"),
+        (lambda: extended_kalman_smoother(ssm, observations, nan_action), r"actions must be finite: actions\[2, 0\] is NaN"),
+        (lambda: ekf_init(ssm, inf_reading[4]), r"observation must be finite or NaN: observation\[1\] is inf"),
+        (lambda: ekf_step(ssm, belief, nan_action[2], observations[1]), r"action must be finite: action\[0\] is NaN"),
+    ]
+    for call, message in cases:
+        with pytest.raises(ValueError, match=message):
+            call()
+    # Under jit the values are unknown: nothing is checked (the outlier gate or the
+    # EM batch guard handle what reaches a compiled program).
+    jax.jit(functools.partial(extended_kalman_filter, ssm)).trace(inf_reading, actions)

@@ -90,10 +90,12 @@ def test_gated_eks_on_glitches_equals_eks_with_the_glitches_missing():
     missing = _eks(MISSING, ACTIONS)
     assert _all_finite(gated)
     np.testing.assert_array_equal(gated.num_gated, 2)
-    # A gated row goes through the NaN row's arithmetic, so the two agree to round-off
-    # (measured: exactly); 1e-6 relative is float32 round-off on O(1) numbers.
+    # A gated row goes through the NaN row's arithmetic, so the two agree to round-off.
+    # They are two programs, which XLA:CPU may round differently: bit for bit with its
+    # MLIR emitters, within 5.2e-7 absolute with the older ones the tests compile
+    # with (tests/compiling.py), on means of O(0.01-1).
     for name in ("means", "covs", "cross_covs", "log_likelihood"):
-        np.testing.assert_allclose(getattr(gated, name), getattr(missing, name), rtol=1e-6, atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(getattr(gated, name), getattr(missing, name), rtol=1e-5, atol=2e-6, err_msg=name)
     filt = _ekf_gated(GLITCHED, ACTIONS)
     expected = np.zeros((NUM_TRAJ, T + 1), bool)
     expected[:, [GLITCH_ALL, GLITCH_ONE]] = True
@@ -106,8 +108,8 @@ def test_gate_leaves_clean_cartpole_data_alone():
     gated = _eks_gated(CLEAN, ACTIONS)
     plain = _eks(CLEAN, ACTIONS)
     np.testing.assert_array_equal(gated.num_gated, 0)
-    for name in ("means", "covs", "cross_covs", "log_likelihood"):
-        np.testing.assert_array_equal(getattr(gated, name), getattr(plain, name), err_msg=name)
+    for name in ("means", "covs", "cross_covs", "log_likelihood"):  # to round-off, as above
+        np.testing.assert_allclose(getattr(gated, name), getattr(plain, name), rtol=1e-5, atol=2e-6, err_msg=name)
     np.testing.assert_array_equal(plain.num_gated, 0)
 
 

@@ -546,6 +546,8 @@ def test_trace_ancestors_follows_the_genealogy():
         ({"observations": np.zeros((T, 2))}, "observations"),
         ({"observations": np.zeros((T + 1, 3))}, "observations"),
         ({"actions": np.zeros(T)}, "actions"),
+        ({"observations": np.full((T + 1, 2), -np.inf)}, r"observations\[0, 0\] is inf"),
+        ({"actions": np.full((T, 1), np.nan)}, r"actions must be finite"),
         ({"observation_log_prob": 3}, "observation_log_prob"),
         ({"observation_log_prob": lambda s, o: s}, "observation_log_prob"),
     ],
@@ -572,6 +574,7 @@ def test_smoother_and_online_bad_arguments_raise_naming_them():
     act = jnp.zeros((T, 1))
     belief = ParticleBelief(jnp.zeros((8, 2)), jnp.zeros(8))
     short = result._replace(ancestors=jax.ShapeDtypeStruct((T - 1, 8), jnp.int32))
+    zero_action, nan_action, inf_reading = jnp.zeros(1), jnp.full(1, jnp.nan), jnp.array([jnp.inf, 0.0])
     wrong_belief = belief._replace(log_weights=jnp.zeros(3))
     cases = [
         ("num_samples", result, lambda r: backward_simulation_smoother(key, ssm, r, act, 0)),
@@ -584,6 +587,10 @@ def test_smoother_and_online_bad_arguments_raise_naming_them():
         ("action", None, lambda _: pf_step(key, ssm, belief, jnp.zeros((1, 1)), jnp.zeros(2))),
         ("num_particles", None, lambda _: pf_init(key, ssm, jnp.zeros(2), 0)),
         ("ess_threshold", None, lambda _: pf_step(key, ssm, belief, jnp.zeros(1), jnp.zeros(2), ess_threshold=-0.1)),
+        # Values are checked where they are known (arrays made outside the trace): an
+        # infinite reading, a NaN action.
+        (r"observation\[0\] is inf", None, lambda _: pf_step(key, ssm, belief, zero_action, inf_reading)),
+        (r"action must be finite", None, lambda _: pf_step(key, ssm, belief, nan_action, jnp.zeros(2))),
     ]
     for match, arg, call in cases:
         with pytest.raises(ValueError, match=match):
