@@ -23,7 +23,7 @@ from embrl_jax import em
 from embrl_jax.elbo import particle_entropy
 from embrl_jax.filters.particle import bootstrap_particle_filter, trace_ancestors
 from tests import reference
-from tests.test_em import LINEAR, _data
+from tests.test_em import LINEAR, _data, _env
 
 Z = 4.5
 NUM, HORIZON = 16, 20
@@ -108,3 +108,59 @@ def test_subsample_posterior_draws_distinct_paths_of_each_trajectory():
     # As many draws as smoothed trajectories (or more) is the plain M-step on all of them.
     assert not em._subsamples(em.EMConfig(num_smoothed=4, m_step_samples=8))
     assert em._subsamples(em.EMConfig(num_smoothed=16, m_step_samples=8))
+
+
+# ---------------------------------------------------------------------------
+# The stochastic M-step (EMConfig.m_step_samples): the gate's guarantee on its own draw
+
+_SUBSET = 8  # of MARKOV's 32 smoothed trajectories per batch trajectory
+_ENV = _env(LINEAR)  # the linear task as a POMDP, for em_init
+_STEPPY = em.EMConfig(learning_rate=0.3, gate_tolerance=0.5, hidden=(16, 16))  # a step size far too large
+
+
+def _subset_q(dynamics, posterior, key):
+    """Q on the draw ``key`` of ``_SUBSET`` paths per trajectory, nats per trajectory, by the public functions."""
+    from embrl_jax import models
+
+    subset = em.subsample_posterior(key, posterior, _SUBSET)
+    ssm = models.dynamics_ssm(dynamics, _ENV)
+    q = jax.vmap(lambda p, o, a: em.expected_log_joint(ssm, p, o, a))(subset, BATCH.observations, BATCH.actions)
+    return jnp.mean(q)
+
+
+@jax.jit
+def _stochastic_updates(posterior, keys, scales, gate_on):
+    """One gated update per (seed and draw, step scale) on the stochastic loss, as the particle M-step takes it."""
+    optimizer = em._dynamics_optimizer(_STEPPY)
+
+    def one(key, scale):
+        key_init, key_draw, key_other = jax.random.split(key, 3)
+        dynamics = em.em_init(key_init, _ENV, _STEPPY).dynamics
+        m0 = em.MStepState(dynamics, optimizer.init(dynamics), scale, jnp.asarray(True), jnp.zeros(()))
+        loss = lambda d: -_subset_q(d, posterior, key_draw) / (HORIZON + 1)
+        new, info = em.gated_update(m0, loss, optimizer, _STEPPY, gate_on, HORIZON, carry_grads=False)
+        gain = _subset_q(new.dynamics, posterior, key_draw) - _subset_q(dynamics, posterior, key_draw)
+        gain_elsewhere = _subset_q(new.dynamics, posterior, key_other) - _subset_q(dynamics, posterior, key_draw)
+        return info.accepted, gain, gain_elsewhere
+
+    return jax.vmap(one)(keys, scales)
+
+
+def test_an_accepted_stochastic_update_never_lowers_its_draws_q():
+    # Recomputed outside the gate with the public expected_log_joint: on the draw the
+    # update was gated on, an accepted update's gain is >= -eps; ungated, the same
+    # steps lose far more. Compared across two draws (no common random numbers) the
+    # "gain" is mostly the draws' difference, which the gate could not bound. Seen:
+    # 21 of 24 accepted with gains of 1.4 to 256 nats; the three rejected would have
+    # lost 6.9, 673 and 1216; another draw's Q was off by up to 7.4 nats.
+    posterior = _e_steps(MARKOV).posterior
+    keys = jax.random.split(jax.random.key(9), 24)
+    scales = jnp.logspace(-3.0, 0.0, 24)  # Adam's first step times the scale: from tiny to far too large
+    accepted, gain, elsewhere = (np.asarray(x) for x in _stochastic_updates(posterior, keys, scales, jnp.asarray(True)))
+    _, gain_off, _ = (np.asarray(x) for x in _stochastic_updates(posterior, keys, scales, jnp.asarray(False)))
+    eps = _STEPPY.gate_tolerance
+    assert 0 < np.sum(accepted) < len(keys), accepted  # the gate has something to decide
+    assert np.all(gain[accepted] >= -eps - 1e-3 * np.abs(gain[accepted]).max()), gain[accepted]
+    np.testing.assert_array_equal(gain_off[accepted], gain[accepted])  # the same candidate, taken either way
+    assert np.min(gain_off) < -10 * eps, gain_off  # the property can fail
+    assert np.max(np.abs(elsewhere - gain)) > eps, "another draw's Q differs by more than the gate's eps"
