@@ -130,6 +130,7 @@ def test_tsr_runs_through_the_chosen_filter(cartpole):
     "env_name, changes, message",
     [
         ("pendulum", {"method": "or", "execution_filter": "ekf"}, "method 'or' acts on observations"),
+        ("pendulum", {"method": "ror", "em": em.EMConfig(known_noise=True)}, "method 'ror' models observations"),
         ("pendulum", {"method": "po-1"}, r"method 'po-1' needs a task with prior models"),
         ("pendulum", {"method": "ek-embrl-2"}, r"method 'ek-embrl-2' needs a task with prior models"),
         ("lidar_nav", {"method": "true-model"}, "needs a task whose reward is known"),

@@ -27,11 +27,16 @@ def _execution(env, config, default: str) -> Callable:
 
 
 def _on_observations(config) -> None:
-    """Methods whose policy acts on observations have no state filter to choose."""
+    """Methods whose policy acts on observations have no state filter to choose, and no state noise to know."""
     if config.execution_filter != "default":
         raise ValueError(
             f"TrainConfig.execution_filter={config.execution_filter!r}: method {config.method!r} acts on "
             "observations and runs through no state filter; leave it 'default'"
+        )
+    if config.em.known_noise:
+        raise ValueError(
+            f"EMConfig.known_noise fixes the model's noise to the task's state transition_cov: method "
+            f"{config.method!r} models observations, whose noise it learns; leave known_noise False"
         )
 
 
