@@ -106,7 +106,7 @@ PANELS: dict[str, Panel] = {
             # The paper's Fig. 1f: TSR's policy runs through an EKF, and the transition noise is known, which
             # concerns the methods that learn a model of the hidden state. PO-1/2 use their prior model's noise;
             # OR's and ROR's model state is the observation (x, theta), for which the task's Q is no noise
-            # (ROR drops it itself; OR would fail on its shape).
+            # (both refuse known_noise).
             "tsr": {"execution_filter": "ekf", **_KNOWN_Q},
             "ek-embrl": _KNOWN_Q,
             "ek-embrl-1": _KNOWN_Q,
