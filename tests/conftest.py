@@ -47,17 +47,21 @@ def x64():
 # Files that take longest, started first: with ``--dist loadfile`` each file
 # runs on one worker, and a long file that starts last ends the suite last.
 _LONG_FIRST = (
-    "tests/test_learners.py",
     "tests/test_cli.py",
-    "tests/test_em.py",
+    "tests/test_faults.py",
+    "tests/test_learners.py",
     "tests/test_ror.py",
-    "tests/test_em_tasks.py",
-    "tests/dreamer/test_world_model.py",
-    "tests/test_em_tasks_cartpole.py",
-    "tests/test_learning.py",
+    "tests/test_em.py",
     "tests/test_train.py",
-    "tests/test_learning_or.py",
+    "tests/filters/test_particle.py",
     "tests/test_em_gate.py",
+    "tests/test_ppo.py",
+    "tests/test_learning.py",
+    "tests/test_em_tasks_cartpole.py",
+    "tests/test_em_tasks.py",
+    "tests/dreamer/test_trainer.py",
+    "tests/test_reproduce.py",
+    "tests/filters/test_outliers.py",
     "tests/test_em_tasks_diff_drive.py",
 )
 
