@@ -34,6 +34,7 @@ import dataclasses
 from typing import Any, Callable, NamedTuple
 
 import jax
+import jax.custom_batching
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
@@ -222,7 +223,9 @@ def make_offline(
         key_model, key_policy, key_learn, key_ppo, key_eval = jax.random.split(key, 5)
         size = int(dataset.actions.shape[0])
         buf = replay.buffer_add(replay.buffer_init(_first(dataset), size), dataset)
-        model = learner.init(key_model)
+        # Under vmap the runs are initialized one after another: flax's orthogonal initializer (ROR's LSTM) runs
+        # LAPACK's QR, whose batched CPU kernel deadlocked XLA's 2-thread pool with 5 runs vmapped.
+        model = jax.custom_batching.sequential_vmap(learner.init)(key_model)
         policy = ppo.ppo_init(key_policy, config.ppo, learner.policy_dim, env.action_dim)
         start = TrainState(model, policy, buf, key, jnp.zeros((), jnp.int32))
         model, policy, infos, ppo_info = _learn_and_optimize(key_learn, key_ppo, learner, config, start, buf)
