@@ -1,0 +1,375 @@
+"""Table 3: offline landmark navigation, the paper's real-robot protocol (§VII-C) in simulation.
+
+    python -m experiments.table3 [--methods p-embrl,tsr,or,ror] [--datasets 5] [--runs 5] [--seeds N]
+        [--prealign] [--model-steps 50] [--ppo-updates 200] [--out results/table3]
+
+Protocol. ``--datasets`` datasets (dataset ``d`` from key ``fold_in(key(0),
+d)``), each ``--trajectories`` (50) episodes of ``--horizon`` (60) steps on
+``landmark_nav``, collected by a fixed forward-walking policy perturbed with
+pink noise: ``a_t = (0.7, 0, 0) + sqrt(0.2) n_t``, ``n`` unit-variance ``1/f``
+noise per action coordinate (``embrl_jax.offline``). The forward command
+0.7 walks about 2.9 m in 60 steps, past the goal's distance (2.7 m), and the
+noise variance is the paper's exploration covariance 0.2; the pink noise's
+slow drift makes the walks fan out around the obstacle (final lateral
+spread about 1.3 m). Every method then learns offline from one dataset
+(``embrl_jax.offline.make_offline``: its learner's model-learning steps on
+batches of the dataset, PPO in the learned model after each, no further data),
+``--runs`` runs per dataset (run ``r`` from key ``fold_in(fold_in(key(1), d),
+r)``, the same for every method), all runs of a (dataset, method) block in one
+``jax.vmap``. Each learned policy runs ``eval_episodes`` (8) deterministic
+episodes on the true system through the method's online filter (P-EMBRL and
+TSR: a particle filter with maximum-likelihood data association on the raw
+detections; OR and ROR: the encoded detections); its return is their mean
+total reward.
+
+Budget (the same for every method; ``embrl_jax.offline``): 50 model-learning
+steps on batches of 16 and 200 PPO updates (4 after each model-learning
+step), the totals of a default ``TrainConfig`` run (10 outer steps of 5
+model-learning steps and 20 PPO updates), every other setting
+``TrainConfig``'s default. The dataset's 50 episodes are about the 80 a
+default online run collects.
+
+``--prealign`` (off by default) is the paper's pre-processing: every
+detection of the dataset is labelled with the landmark it matches at the
+true state (the simulation's on-board localization; ``envs.landmark_aligned``)
+and models learn with known correspondences. Only P-EMBRL's learning uses
+the labels (its E-step's observation density); TSR learns from the states,
+and OR and ROR regress an encoding of the set of detections that the labels
+do not change, so their rows are the unaligned ones, recomputed. Policies
+always run on the raw sensor.
+
+Writes to ``--out`` (default ``results/table3``, ``results/table3/prealigned``
+with ``--prealign``): ``runs.csv`` (one row per dataset, run and method:
+``dataset, run, method, return, wall``, then the filter's estimation error,
+the one-step model error on the dataset's true states, the final ELBO,
+accepted-update fraction, smoothed fraction and last PPO return), ``steps.csv``
+(per model-learning step: ELBO, accepted fraction, smoothed fraction),
+``summary.csv`` (per method: mean, 95% Student-t half-width, median, min,
+max of the returns over all runs, the normalized score (mean - random) /
+(TSR - random) (empty where TSR is not above random), the mean smoothed
+fraction and the wall seconds, plus a ``random`` row of 64 uniformly
+random-action episodes), ``table.md`` and
+``setup.json`` (the setup, each method's config, the commands, the
+machine). ``wall`` is a block's seconds (compilation included in a method's
+first block) divided by its runs. After each block the files are rewritten;
+a rerun skips the blocks already there, so a killed run resumes; a different
+setup or config needs another ``--out``.
+
+``--seeds N`` is N trials per method, ``N / datasets`` runs per dataset
+(``--seeds 30`` is the paper's trial count on a GPU). ``--tiny`` shrinks
+networks, particles and PPO batches for smoke tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from benchmarks.timing import machine
+from embrl_jax import ppo
+from embrl_jax.config import TRAIN_EM, TrainConfig
+from embrl_jax.offline import OFFLINE_MODEL_STEPS, OFFLINE_PPO_UPDATES, collect_dataset, make_offline, offline_config
+from embrl_jax.rollout import random_rollouts
+from embrl_jax.stats import mean_interval
+from envs.landmark_aligned import aligned, prealign
+from experiments import positive_int
+
+TASK = "landmark_nav"
+METHODS = ("p-embrl", "tsr", "or", "ror")
+REFERENCE = "tsr"  # the normalization's 1
+NUM_TRAJECTORIES = 50  # n, the paper's
+BASE_ACTION = (0.7, 0.0, 0.0)  # walk forward (normalized command)
+NOISE_COV = 0.2  # variance of the pink action noise, the paper's exploration covariance
+RANDOM_EPISODES = 64
+SMOOTHING_METHODS = ("p-embrl", "ek-embrl", "ek-embrl-1", "ek-embrl-2")  # learners with a filter/smoother choice
+
+RUN_COLUMNS = (
+    "dataset", "run", "method", "return", "wall",
+    "estimation_error", "model_error", "elbo", "accept_rate", "smoothed_fraction", "ppo_return",
+)  # fmt: skip
+STEP_COLUMNS = ("dataset", "run", "method", "step", "elbo", "accept_rate", "smoothed_fraction")
+SUMMARY_COLUMNS = (
+    "method", "n", "mean", "ci95", "median", "min", "max", "normalized", "smoothed_fraction", "wall",
+)  # fmt: skip
+
+
+def tiny_overrides() -> dict:
+    """``TrainConfig`` fields of ``--tiny``: small networks, particles and PPO batches (smoke tests only)."""
+    return dict(
+        batch_size=2,
+        eval_episodes=2,
+        execution_particles=16,
+        em=dataclasses.replace(TRAIN_EM, num_particles=16, num_smoothed=4, em_iterations=1, m_steps=2, hidden=(8,)),
+        ppo=ppo.PPOConfig(num_envs=4, rollout_length=8, num_epochs=1, num_minibatches=2, hidden_sizes=(8,)),
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags ``table3`` and ``ablation`` share: trials, the protocol's sizes, the budget, the output."""
+    parser.add_argument("--datasets", type=positive_int, default=5)
+    parser.add_argument("--runs", type=positive_int, default=5, help="runs per dataset")
+    parser.add_argument("--seeds", type=positive_int, default=None,
+                        help="trials per method, split evenly over the datasets (sets --runs)")
+    parser.add_argument("--prealign", action="store_true", help="learn from detections aligned at the true state")
+    parser.add_argument("--trajectories", type=positive_int, default=NUM_TRAJECTORIES, help="n per dataset")
+    parser.add_argument("--horizon", type=positive_int, default=None, help="T (default: the task's 60)")
+    parser.add_argument("--model-steps", type=positive_int, default=OFFLINE_MODEL_STEPS)
+    parser.add_argument("--ppo-updates", type=positive_int, default=OFFLINE_PPO_UPDATES)
+    parser.add_argument("--eval-episodes", type=positive_int, default=None, help="default: TrainConfig's 8")
+    parser.add_argument("--tiny", action="store_true", help="tiny networks and particles (smoke tests)")
+    parser.add_argument("--out", default=None)
+
+
+def trials(args) -> tuple[int, int]:
+    """``(datasets, runs per dataset)`` from the flags."""
+    if args.seeds is None:
+        return args.datasets, args.runs
+    if args.seeds % args.datasets:
+        raise SystemExit(f"--seeds {args.seeds} must be a multiple of --datasets {args.datasets}")
+    return args.datasets, args.seeds // args.datasets
+
+
+def config(args, method: str, **em_changes) -> TrainConfig:
+    """The offline ``TrainConfig`` of ``method`` at the flags' budget (``em_changes``: ablation settings)."""
+    overrides = tiny_overrides() if args.tiny else {}
+    if args.eval_episodes is not None:
+        overrides["eval_episodes"] = args.eval_episodes
+    if em_changes:
+        overrides["em"] = dataclasses.replace(overrides.get("em", TRAIN_EM), **em_changes)
+    return offline_config(method, args.model_steps, args.ppo_updates, **overrides)
+
+
+def _setup(args, runs: int) -> dict:
+    return {
+        "task": TASK,
+        "horizon": args.horizon,
+        "trajectories": args.trajectories,
+        "base_action": list(BASE_ACTION),
+        "noise_cov": NOISE_COV,
+        "model_steps": args.model_steps,
+        "ppo_updates": args.ppo_updates,
+        "eval_episodes": args.eval_episodes,
+        "runs": runs,
+        "prealign": args.prealign,
+        "tiny": args.tiny,
+    }
+
+
+def _read_csv(path: str) -> list[dict]:
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _write_csv(path: str, columns, rows: list[dict]) -> None:
+    with open(path + ".tmp", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(columns))
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(path + ".tmp", path)
+
+
+def _write_json(path: str, data: dict) -> None:
+    with open(path + ".tmp", "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(path + ".tmp", path)
+
+
+def _open_record(out: str, setup: dict, configs: dict, command: str) -> dict:
+    """``setup.json``'s record with this command added; exits when the folder holds another setup or config."""
+    path = os.path.join(out, "setup.json")
+    record = {"setup": setup, "configs": {}, "commands": []}
+    if os.path.exists(path):
+        with open(path) as f:
+            record = json.load(f)
+        if record["setup"] != setup:
+            raise SystemExit(f"{path} holds results for {record['setup']}, not {setup}: pass another --out")
+    for name, text in configs.items():
+        if record["configs"].get(name, text) != text:
+            raise SystemExit(f"{path} holds {name!r} with another config: pass another --out")
+        record["configs"][name] = text
+    record["commands"].append(command)
+    record["machine"] = machine()
+    return record
+
+
+def choice_steps(config: TrainConfig) -> int:
+    """The first model-learning steps a run's smoothed fraction is averaged over; 0 for learners without a smoother.
+
+    With evidence-gated smoothing (§V-C) the steps in which the gate chooses
+    between filter and smoother; without it all steps (the fraction is 1).
+    """
+    if config.method not in SMOOTHING_METHODS:
+        return 0
+    limit = config.em.gate_smoothing_steps if config.em.gate_smoothing else None
+    return config.model_steps if limit is None else min(limit, config.model_steps)
+
+
+def _block_rows(dataset: int, name: str, config: TrainConfig, metrics, wall: float) -> tuple[list, list]:
+    """``runs.csv`` and ``steps.csv`` rows of one (dataset, method) block's vmapped metrics."""
+    m = jax.tree.map(np.asarray, metrics)
+    window = choice_steps(config)
+    runs, steps = [], []
+    for r in range(m.returns.shape[0]):
+        fraction = float(np.mean(m.smoothed_fraction[r, :window])) if window else math.nan
+        runs.append({
+            "dataset": dataset, "run": r, "method": name, "return": float(np.mean(m.returns[r])),
+            "wall": wall / m.returns.shape[0], "estimation_error": float(m.estimation_error[r]),
+            "model_error": float(m.model_error[r]), "elbo": float(m.elbo[r, -1]),
+            "accept_rate": float(np.mean(m.accept_rate[r])), "smoothed_fraction": fraction,
+            "ppo_return": float(m.ppo_return[r]),
+        })  # fmt: skip
+        for s in range(m.elbo.shape[1]):
+            steps.append({
+                "dataset": dataset, "run": r, "method": name, "step": s, "elbo": float(m.elbo[r, s]),
+                "accept_rate": float(m.accept_rate[r, s]), "smoothed_fraction": float(m.smoothed_fraction[r, s]),
+            })  # fmt: skip
+    return runs, steps
+
+
+def summarize(rows: list[dict], random_returns: np.ndarray, reference: str = REFERENCE) -> list[dict]:
+    """``summary.csv``'s rows: per method (in order of appearance), then ``random``."""
+    rand = float(np.mean(random_returns))
+    by_method: dict[str, list[dict]] = {}
+    for row in rows:
+        by_method.setdefault(row["method"], []).append(row)
+    ref = by_method.get(reference)
+    ref_mean = float(np.mean([float(r["return"]) for r in ref])) if ref else math.nan
+    scale = ref_mean - rand
+
+    def stats(name, values, fraction, wall):
+        mean, half = mean_interval(values)
+        return {
+            "method": name, "n": len(values), "mean": float(mean), "ci95": float(half) if len(values) > 1 else math.nan,
+            "median": float(np.median(values)), "min": float(np.min(values)), "max": float(np.max(values)),
+            "normalized": (float(mean) - rand) / scale if scale > 0 else math.nan,  # none where TSR <= random
+            "smoothed_fraction": fraction, "wall": wall,
+        }  # fmt: skip
+
+    out = []
+    for name, group in by_method.items():
+        fractions = [float(r["smoothed_fraction"]) for r in group]
+        fraction = float(np.mean(fractions)) if not all(math.isnan(f) for f in fractions) else math.nan
+        out.append(stats(name, [float(r["return"]) for r in group], fraction, sum(float(r["wall"]) for r in group)))
+    out.append(stats("random", np.asarray(random_returns, np.float64), math.nan, math.nan))
+    return out
+
+
+def markdown(summary: list[dict], title: str, notes: list[str]) -> str:
+    """The summary as a markdown table (the paper's Table 3 columns, then ours)."""
+    lines = [f"# {title}", "", *notes, "",
+             "| method | mean ± 95% CI | median | min | max | normalized | smoothed fraction | wall (s) |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    fmt = lambda x, p=2: "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{p}f}"
+    for s in summary:
+        lines.append(
+            f"| {s['method']} | {fmt(s['mean'])} ± {fmt(s['ci95'])} | {fmt(s['median'])} | {fmt(s['min'])} | "
+            f"{fmt(s['max'])} | {fmt(s['normalized'])} | {fmt(s['smoothed_fraction'])} | {fmt(s['wall'], 0)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _dataset(env, learn_env, index: int, num: int):
+    data = jax.jit(lambda k: collect_dataset(k, env, num, BASE_ACTION, NOISE_COV))(jax.random.fold_in(jax.random.key(0), index))
+    return data if learn_env is env else jax.jit(lambda d: prealign(learn_env, d))(data)
+
+
+def _run_keys(dataset: int, runs: int) -> jax.Array:
+    base = jax.random.fold_in(jax.random.key(1), dataset)
+    return jnp.stack([jax.random.fold_in(base, r) for r in range(runs)])
+
+
+def _done(rows: list[dict], dataset: int, name: str, runs: int) -> bool:
+    have = {int(r["run"]) for r in rows if int(r["dataset"]) == dataset and r["method"] == name}
+    return have >= set(range(runs))
+
+
+def run(args, arms: dict[str, TrainConfig], title: str, default_out: str, command: str) -> list[dict]:
+    """Runs every missing (dataset, arm) block and rewrites the result files after each; returns the summary.
+
+    Args:
+      args: the parsed ``add_arguments`` flags.
+      arms: name -> offline ``TrainConfig`` (the ``method`` column is the name).
+      title: the heading of ``table.md``.
+      default_out: the output folder without ``--out``.
+      command: the command line, recorded in ``setup.json``.
+    """
+    num_datasets, runs = trials(args)
+    out = args.out or default_out
+    os.makedirs(out, exist_ok=True)
+    record = _open_record(out, _setup(args, runs), {n: repr(c) for n, c in arms.items()}, command)
+    _write_json(os.path.join(out, "setup.json"), record)
+    env = envs.make(TASK) if args.horizon is None else envs.make(TASK, horizon=args.horizon)
+    learn_env = aligned(env) if args.prealign else env
+    random_returns = np.asarray(jax.jit(lambda k: jnp.sum(random_rollouts(env, k, RANDOM_EPISODES).rewards, -1))(
+        jax.random.key(123)))
+    paths = {name: os.path.join(out, name) for name in ("runs.csv", "steps.csv", "summary.csv", "table.md")}
+    rows, steps = _read_csv(paths["runs.csv"]), _read_csv(paths["steps.csv"])
+    compiled = {}
+    for d in range(num_datasets):
+        data = None
+        for name, cfg in arms.items():
+            if _done(rows, d, name, runs):
+                continue
+            data = _dataset(env, learn_env, d, args.trajectories) if data is None else data
+            if name not in compiled:
+                compiled[name] = jax.jit(jax.vmap(make_offline(env, cfg, learn_env), in_axes=(0, None)))
+            start = time.perf_counter()
+            _, metrics = compiled[name](_run_keys(d, runs), data)
+            metrics = jax.block_until_ready(metrics)
+            wall = time.perf_counter() - start
+            new_runs, new_steps = _block_rows(d, name, cfg, metrics, wall)
+            keep = lambda r: not (int(r["dataset"]) == d and r["method"] == name)
+            rows = [r for r in rows if keep(r)] + new_runs
+            steps = [r for r in steps if keep(r)] + new_steps
+            _write_csv(paths["runs.csv"], RUN_COLUMNS, rows)
+            _write_csv(paths["steps.csv"], STEP_COLUMNS, steps)
+            summary = summarize(rows, random_returns)
+            _write_csv(paths["summary.csv"], SUMMARY_COLUMNS, summary)
+            print(f"dataset {d} {name}: returns {[round(r['return'], 3) for r in new_runs]} ({wall:.0f} s)", flush=True)
+    summary = summarize(rows, random_returns)
+    _write_csv(paths["summary.csv"], SUMMARY_COLUMNS, summary)
+    notes = [
+        f"`{c}`" for c in record["commands"]
+    ] + [
+        f"{num_datasets} datasets x {runs} runs; {args.trajectories} trajectories of {env.horizon} steps per dataset; "
+        f"{args.model_steps} model-learning steps, {args.ppo_updates} PPO updates; prealign={args.prealign}; "
+        f"random: {RANDOM_EPISODES} uniformly random-action episodes. Machine: {record['machine']}.",
+    ]
+    with open(paths["table.md"], "w") as f:
+        f.write(markdown(summary, title, notes))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--methods", default=",".join(METHODS))
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    methods = args.methods.split(",")
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise SystemExit(f"--methods: unknown {unknown}; Table 3's are {METHODS}")
+    arms = {m: config(args, m) for m in methods}
+    default_out = os.path.join("results", "table3", "prealigned" if args.prealign else "")
+    command = "python -m experiments.table3 " + " ".join(sys.argv[1:] if argv is None else argv)
+    title = "Table 3 (simulated): total reward on landmark_nav" + (", pre-aligned detections" if args.prealign else "")
+    summary = run(args, arms, title, default_out.rstrip(os.sep), command)
+    print(markdown(summary, title, []))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
