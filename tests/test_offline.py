@@ -145,6 +145,13 @@ def test_the_smoothed_fraction_is_averaged_over_the_steps_that_choose():
     assert table3.choice_steps(_tiny("tsr")) == 0
 
 
+def test_seeds_are_trials_split_over_the_datasets():
+    flags = lambda seeds: argparse.Namespace(seeds=seeds, datasets=5, runs=5)
+    assert table3.trials(flags(None)) == (5, 5) and table3.trials(flags(30)) == (5, 6)
+    with pytest.raises(SystemExit, match="multiple of --datasets"):
+        table3.trials(flags(7))
+
+
 @pytest.mark.slow
 def test_ablation_script_reports_the_smoothed_fraction(tmp_path):
     # One P-EMBRL arm: each arm compiles its own program (about 40 s here).
