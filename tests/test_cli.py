@@ -249,6 +249,9 @@ def sub_env(tmp_path_factory):
         XLA_FLAGS=QUICK_XLA_FLAGS,
         JAX_PLATFORMS="cpu",
         JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax_cache")),
+        # Every program, however quick to compile: the subprocesses repeat each other's small ones
+        # (a warm `embrl train` of the tiny run: 12.6 s against 14.4 s with the default 1 s minimum).
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
         JAX_NUMPY_RANK_PROMOTION="raise",
         PYTHONPATH=ROOT + os.pathsep + env.get("PYTHONPATH", ""),
     )

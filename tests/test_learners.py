@@ -37,8 +37,10 @@ def _changed(a, b) -> bool:
 # p-embrl's loop is exercised by tests/test_train.py (fast tier); the other
 # methods' runs are part of the full suite only (one compilation each, 10-25 s).
 # ek-embrl-2 and po-2 are ek-embrl-1's and po-1's programs with the other prior
-# model: that they use prior_ssm(2) is checked below, without a loop of their own.
-SAME_PROGRAM = ("ek-embrl-2", "po-2")
+# model (that they use prior_ssm(2) is checked below), and true-model is the
+# same fixed-model learner on the task's true model (checked below): none needs
+# a loop of its own.
+SAME_PROGRAM = ("ek-embrl-2", "po-2", "true-model")
 
 
 @pytest.mark.parametrize(
@@ -99,10 +101,13 @@ def test_ek_embrl_k_first_e_step_uses_the_prior(cartpole, monkeypatch):
 
 
 def test_po_trains_in_and_filters_with_the_prior_model(cartpole):
+    """PO-k trains in and filters with prior_ssm(k), true-model with true_ssm() (here through an EKF, as PO)."""
     env, data = cartpole
-    for index in (1, 2):
-        learner = make_learner(env, dataclasses.replace(TINY, method=f"po-{index}"))
-        prior = env.prior_ssm(index)
+    for index in (1, 2, None):
+        method = "true-model" if index is None else f"po-{index}"
+        config = dataclasses.replace(TINY, method=method, execution_filter="ekf" if index is None else "default")
+        learner = make_learner(env, config)
+        prior = env.true_ssm() if index is None else env.prior_ssm(index)
         state = learner.init(jax.random.key(0))
         assert jax.tree.leaves(state) == []  # nothing learned
         s, a, key = data.states[0, 3], data.actions[0, 3], jax.random.key(7)
