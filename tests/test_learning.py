@@ -46,8 +46,9 @@ def late(curve) -> float:
 def test_p_embrl_learns_to_balance_through_its_filter():
     random = float(random_return(envs.make("pendulum"), jax.random.key(123), 64))
     curve = learning_curve("p-embrl")
-    # Measured in a 5-outer-step run, whose first 4 steps are this scan: 23.0,
-    # 76.9, 80.9, 80.0 (late mean 80.5) against random 12.0. The bar is half
-    # way from random to the true-model filter's PD controller (about 50.5),
-    # and at least MARGIN above the level OR must stay under.
+    # Measured (this scan, at 4e24d71): -15.9, 44.8, 71.9, 73.8 (late mean 72.9)
+    # against random 11.0; three outer steps would end at 58.4, too close to the
+    # bar for a test. The bar is half way from random to the true-model filter's
+    # PD controller (about 50), and at least MARGIN above the level OR must stay
+    # under.
     assert late(curve) > max(random + 0.5 * (89.0 - random), NO_BALANCE + MARGIN), (curve, random)
