@@ -54,6 +54,7 @@ import dataclasses
 from typing import Any, Callable, NamedTuple
 
 import jax
+import jax.custom_batching
 import jax.numpy as jnp
 import optax
 
@@ -307,6 +308,11 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
     cell_size = int(em_config.hidden[0])
     policy_dim = 2 * cell_size + obs_dim
 
+    # Under vmap (seeds) the initializations run one after another: flax's orthogonal
+    # initializer of the LSTM runs LAPACK's QR, whose batched CPU kernel deadlocked
+    # XLA's thread pool on 2 cores with 5 seeds vmapped (`embrl train --method ror
+    # --seeds 5` hung in its first step).
+    @jax.custom_batching.sequential_vmap
     def init(key: jax.Array) -> RORState:
         key_model, key_reward = jax.random.split(key)
         params = models.init_recurrent_observation(
