@@ -33,16 +33,21 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 12  # enough outer steps (one ~0.1 s checkpoint each) to kill a run in the middle
 
 
-def tiny_argv(config: TrainConfig = TINY) -> list[str]:
-    """Flags that turn the default TrainConfig into ``config`` (method and outer steps left out)."""
-    argv = []
+def changed_settings(config: TrainConfig = TINY) -> list[tuple]:
+    """``(flags setting, formatted value)`` where ``config`` differs from the default (method, outer steps left out)."""
+    changed = []
     for s in flags.settings():
         value = config
         for part in s.path:
             value = getattr(value, part)
         if s.path not in (("method",), ("num_outer_steps",), ("em", "estimator")) and value != s.default:
-            argv += [s.flag, flags.format_value(value)]
-    return argv
+            changed.append((s, flags.format_value(value)))
+    return changed
+
+
+def tiny_argv(config: TrainConfig = TINY) -> list[str]:
+    """Flags that turn the default TrainConfig into ``config`` (method and outer steps left out)."""
+    return [part for s, value in changed_settings(config) for part in (s.flag, value)]
 
 
 RUN = ["--env", "pendulum", "--env-arg", "horizon=10", "--seeds", "8", "--seed", "3", *tiny_argv()]

@@ -20,21 +20,15 @@ import shutil
 import numpy as np
 import pytest
 
-from embrl_jax.cli import flags, runs
+from embrl_jax.cli import runs
 from experiments import reproduce
+from tests.test_cli import changed_settings
 from tests.test_train import TINY
 
 
 def tiny_settings() -> list[str]:
     """``--set FIELD=VALUE`` pairs that turn the default TrainConfig into TINY (method and outer steps left out)."""
-    argv = []
-    for s in flags.settings():
-        value = TINY
-        for part in s.path:
-            value = getattr(value, part)
-        if s.path not in (("method",), ("num_outer_steps",), ("em", "estimator")) and value != s.default:
-            argv += ["--set", f"{'.'.join(s.path)}={flags.format_value(value)}"]
-    return argv
+    return [part for s, value in changed_settings(TINY) for part in ("--set", f"{'.'.join(s.path)}={value}")]
 
 
 def _snapshot(folder) -> dict:
