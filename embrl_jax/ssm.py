@@ -126,7 +126,9 @@ def check_values(name: str, values, allow_infinite: bool = False, allow_nan: boo
         return
     where = tuple(int(i) for i in np.argwhere(bad)[0])
     kind = "inf" if np.isinf(x[where]) else "NaN"
-    hint = "; mark a missing reading NaN, or gate faulty ones with outlier_threshold" if kind == "inf" and allow_nan else ""
+    hint = ""
+    if kind == "inf" and allow_nan:
+        hint = "; mark a missing reading NaN, or gate faulty ones with outlier_threshold"
     count = int(np.sum(bad))
     raise ValueError(f"{name} must be finite{' or NaN' if allow_nan else ''}: {name}{list(where)} is {kind} "
                      f"({count} bad {'entry' if count == 1 else 'entries'}){hint}")
