@@ -67,7 +67,7 @@ import numpy as np
 import envs
 from benchmarks.timing import machine as describe_machine
 from embrl_jax import cli, rollout
-from embrl_jax.cli import flags, plots, runs
+from embrl_jax.cli import flags, plans, plots, runs
 from embrl_jax.stats import mean_interval, t_quantile
 from embrl_jax.train import TrainConfig
 
@@ -179,17 +179,11 @@ def parse_settings(pairs: list[str]) -> dict:
 
 
 def parse_env_args(task: str, pairs: list[str]) -> dict:
-    """``["horizon=10"]`` -> ``{"horizon": 10}``, typed by the task's annotations."""
-    types_, out = runs.env_field_types(task), {}
-    for pair in pairs:
-        name, sep, text = pair.partition("=")
-        if not sep or name not in types_:
-            raise SystemExit(f"--env-arg {pair!r}: expected NAME=VALUE with a constant of {task}: {', '.join(types_)}")
-        try:
-            out[name] = flags.parse_value(text, types_[name])
-        except ValueError as err:
-            raise SystemExit(f"--env-arg {pair!r}: {err}") from None
-    return out
+    """``["horizon=10"]`` -> ``{"horizon": 10}``, typed by the task's annotations (as ``embrl --env-arg``)."""
+    try:
+        return plans.env_kwargs(task, pairs)
+    except runs.RunError as err:
+        raise SystemExit(f"--env-arg: {err}") from None
 
 
 def method_config(panel: Panel, method: str, overrides: dict, outer_steps: int | None):

@@ -11,7 +11,6 @@ figure are checked on made-up curves.
 """
 
 import csv
-import hashlib
 import json
 import math
 import os
@@ -22,23 +21,13 @@ import pytest
 
 from embrl_jax.cli import runs
 from experiments import reproduce
-from tests.test_cli import changed_settings
+from tests.test_cli import _snapshot, changed_settings
 from tests.test_train import TINY
 
 
 def tiny_settings() -> list[str]:
     """``--set FIELD=VALUE`` pairs that turn the default TrainConfig into TINY (method and outer steps left out)."""
     return [part for s, value in changed_settings(TINY) for part in ("--set", f"{'.'.join(s.path)}={value}")]
-
-
-def _snapshot(folder) -> dict:
-    out = {}
-    for dirpath, _, names in os.walk(folder):
-        for name in names:
-            path = os.path.join(dirpath, name)
-            with open(path, "rb") as f:
-                out[os.path.relpath(path, folder)] = (os.stat(path).st_mtime_ns, hashlib.sha256(f.read()).hexdigest())
-    return out
 
 
 def _read(path) -> str:

@@ -27,7 +27,7 @@ def _flag_hint(message: str) -> str:
     return f"{message} (flag --{prefix}{match.group(2).replace('_', '-')})"
 
 
-def _env_kwargs(env_name: str, pairs: list[str] | None) -> dict:
+def env_kwargs(env_name: str, pairs: list[str] | None) -> dict:
     """``--env-arg NAME=VALUE`` pairs, typed by the task's annotations."""
     types_ = runs.env_field_types(env_name)
     kwargs = {}
@@ -59,7 +59,7 @@ def resolve_fresh(args):
     for name in ("seeds", "checkpoint_every"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             raise RunError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    kwargs = _env_kwargs(env_name, args.env_arg)
+    kwargs = env_kwargs(env_name, args.env_arg)
     given = {s: getattr(args, s.dest) for s in flags.settings() if hasattr(args, s.dest)}
     try:
         env = envs.make(env_name, **kwargs)
@@ -132,7 +132,7 @@ def _check_resume_flags(args, run: runs.Run) -> None:
         if where == ("num_outer_steps",):
             continue
         if where == "env_arg":
-            want = _env_kwargs(run.env, value)
+            want = env_kwargs(run.env, value)
             types_ = runs.env_field_types(run.env)
             have = {k: runs.from_json(run.env_constants.get(k), types_[k]) for k in want}
             shown_value, shown_have = value, have
