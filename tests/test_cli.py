@@ -307,9 +307,10 @@ def test_run_folder(finished):
     assert f"{STEPS}/{STEPS} outer steps" in done.stderr and "ETA" in done.stderr
 
 
-@pytest.mark.slow
-def test_killed_run_resumes_to_the_same_metrics(finished, tmp_path, sub_env):
-    out = tmp_path / "killed"
+@pytest.fixture(scope="module")
+def killed(finished, tmp_path_factory, sub_env):
+    """The finished run's command, killed (SIGKILL) once its first checkpoint exists; ``damaged`` resumes it."""
+    out = tmp_path_factory.mktemp("killed") / "run"
     command = _command("train", *RUN, "--method", "tsr", "--num-outer-steps", STEPS, "--out", out)
     proc = subprocess.Popen(command, env=sub_env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 300
@@ -319,19 +320,36 @@ def test_killed_run_resumes_to_the_same_metrics(finished, tmp_path, sub_env):
             break
         time.sleep(0.005)
     proc.wait()
-    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
-    assert len(runs.read_metrics(str(out / "metrics.csv"))) < 8 * STEPS
-    resumed = _embrl(sub_env, "train", "--resume", out)
-    assert resumed.returncode == 0, resumed.stderr
+    return out, proc.returncode, len(runs.read_metrics(str(out / "metrics.csv")))
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_to_the_same_metrics(finished, killed, damaged):
+    out, code, rows_when_killed = killed
+    assert code == -signal.SIGKILL, "the run ended before it could be killed"
+    assert rows_when_killed < 8 * STEPS
+    code, _, err, _ = damaged[2]["killed"]
+    assert code == 0, err
     assert _read(out / "metrics.csv") == _read(finished[0] / "metrics.csv")
 
 
 CALLS_SCRIPT = """
-import json, os, sys, tempfile
+import hashlib, json, os, sys, tempfile
 from embrl_jax import cli
 
+def snapshot(folder):
+    out = {}
+    for dirpath, _, names in os.walk(folder):
+        for name in names:
+            path = os.path.join(dirpath, name)
+            with open(path, "rb") as f:
+                digest = hashlib.sha256(f.read()).hexdigest()
+            stat = os.stat(path)
+            out[os.path.relpath(path, folder)] = [stat.st_size, stat.st_mtime_ns, digest]
+    return out
+
 results = {}
-for name, argv in json.loads(sys.argv[1]).items():  # one process: the imports and compilations are shared
+for name, (argv, watch) in json.loads(sys.argv[1]).items():  # one process: the imports and compilations are shared
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         saved = os.dup(1), os.dup(2)
         os.dup2(out.fileno(), 1)
@@ -345,17 +363,20 @@ for name, argv in json.loads(sys.argv[1]).items():  # one process: the imports a
             os.dup2(saved[1], 2)
         out.seek(0)
         err.seek(0)
-        results[name] = [code, out.read(), err.read()]
+        results[name] = [code, out.read(), err.read(), snapshot(watch) if watch else None]
 print(json.dumps(results))
 """
 
 
 @pytest.fixture(scope="module")
-def damaged(finished, tmp_path_factory, sub_env):
+def damaged(finished, killed, tmp_path_factory, sub_env):
     """Copies of the finished run, each damaged in one way, resumed (or evaluated) by the command.
 
-    The calls share one subprocess; the corrupt checkpoint goes last, so that
-    nothing orbax leaves behind can reach another call.
+    The calls share one subprocess (each process costs seconds of imports and
+    tracing): before the damaged copies, the killed run's resume and a
+    ``compare`` of two methods with its resume (the TSR folder's snapshot
+    taken after each); the corrupt checkpoint goes last, so that nothing
+    orbax leaves behind can reach another call.
     """
     base = tmp_path_factory.mktemp("damaged")
     cases = {}
@@ -375,14 +396,21 @@ def damaged(finished, tmp_path_factory, sub_env):
     # Rows past the newest checkpoint (here: that checkpoint deleted):
     shutil.rmtree(cases["rows_ahead"] / "checkpoints" / f"step_{STEPS}")
     before = {name: _snapshot(path) for name, path in cases.items()}
-    calls = {name: ["train", "--resume", str(path)] for name, path in cases.items()}
-    calls["eval"] = ["eval", str(cases["eval"]), "--episodes", "3"]
+    compared = base / "cmp"
+    calls = {
+        "killed": (["train", "--resume", str(killed[0])], None),
+        "compare": (["compare", "--methods", "tsr,or", *RUN, "--num-outer-steps", "2", "--out", str(compared)], compared / "tsr"),
+        "compare_resume": (["compare", "--resume", str(compared)], compared / "tsr"),
+    }
+    calls.update({name: (["train", "--resume", str(path)], None) for name, path in cases.items()})
+    calls["eval"] = (["eval", str(cases["eval"]), "--episodes", "3"], None)
+    calls = {name: (argv, watch and str(watch)) for name, (argv, watch) in calls.items()}
     script = tmp_path_factory.mktemp("scripts") / "calls.py"
     script.write_text(textwrap.dedent(CALLS_SCRIPT))
     argv = [sys.executable, str(script), json.dumps(calls)]
     done = subprocess.run(argv, capture_output=True, text=True, env=sub_env, cwd=ROOT, timeout=600)
     assert done.returncode == 0, done.stderr
-    return cases, before, json.loads(done.stdout.strip().splitlines()[-1])
+    return cases, before, json.loads(done.stdout.strip().splitlines()[-1]), compared
 
 
 @pytest.mark.slow
@@ -395,8 +423,8 @@ def damaged(finished, tmp_path_factory, sub_env):
     ],
 )
 def test_bad_checkpoints_exit_2_and_change_nothing(damaged, case, message):
-    cases, before, results = damaged
-    code, out, err = results[case]
+    cases, before, results, _ = damaged
+    code, out, err, _ = results[case]
     assert code == 2 and out == ""
     assert err.startswith("embrl: error: ") and err.count("\n") == 1, err
     assert message.format(path=cases[case]) in err, err
@@ -406,8 +434,8 @@ def test_bad_checkpoints_exit_2_and_change_nothing(damaged, case, message):
 @pytest.mark.slow
 @pytest.mark.parametrize("case", ["rows_behind", "rows_ahead"])
 def test_resume_reconciles_checkpoints_and_rows(finished, damaged, case):
-    cases, _, results = damaged
-    code, _, err = results[case]
+    cases, _, results, _ = damaged
+    code, _, err, _ = results[case]
     assert code == 0, err
     assert _read(cases[case] / "metrics.csv") == _read(finished[0] / "metrics.csv")
     assert checkpoint.steps(str(cases[case] / "checkpoints"))[-1] == STEPS
@@ -415,8 +443,8 @@ def test_resume_reconciles_checkpoints_and_rows(finished, damaged, case):
 
 @pytest.mark.slow
 def test_eval_reports_every_seed(damaged):
-    _, _, results = damaged
-    code, out, err = results["eval"]
+    results = damaged[2]
+    code, out, err, _ = results["eval"]
     assert code == 0, err
     lines = out.splitlines()
     assert lines[0] == f"embrl eval: tsr on pendulum, checkpoint of outer step {STEPS}, 3 episodes per seed"
@@ -438,24 +466,21 @@ def test_plot_redraws_several_runs(finished, damaged, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_compare_trains_each_method_and_resumes(tmp_path, sub_env):
+def test_compare_trains_each_method_and_resumes(damaged):
     from matplotlib import image
 
-    out = tmp_path / "cmp"
-    done = _embrl(sub_env, "compare", "--methods", "tsr,or", *RUN, "--num-outer-steps", 2, "--out", out)
-    assert done.returncode == 0, done.stderr
+    results, out = damaged[2], damaged[3]
+    code, _, err, before = results["compare"]
+    assert code == 0, err
     assert sorted(os.listdir(out)) == ["compare.json", "curve.png", "or", "tsr"]
     for method in ("tsr", "or"):
         rows = runs.read_metrics(str(out / method / "metrics.csv"))
         assert {r["method"] for r in rows} == {method} and len(rows) == 16
     assert json.loads(_read(out / "or" / "config.json"))["config"]["em"]["hidden"] == [8, 8]
     assert image.imread(str(out / "curve.png")).ndim == 3
-    before = _snapshot(out / "tsr")
-    again = _embrl(sub_env, "compare", "--resume", out)
-    assert again.returncode == 0, again.stderr
-    assert {k: v for k, v in _snapshot(out / "tsr").items() if k != "curve.png"} == {
-        k: v for k, v in before.items() if k != "curve.png"
-    }
+    code, _, err, after = results["compare_resume"]
+    assert code == 0, err
+    assert {k: v for k, v in after.items() if k != "curve.png"} == {k: v for k, v in before.items() if k != "curve.png"}
 
 
 SHARDING_SCRIPT = """
