@@ -16,8 +16,14 @@ Two numerical choices are made once, here, for the whole library:
   the triangular solves are written as unrolled element-wise arithmetic.
   Batched LAPACK calls on 2x2..8x8 matrices are dominated by per-call
   overhead on CPU; the unrolled form fuses into a few XLA kernels and
-  vectorizes over the batch. Larger matrices use LAPACK with a jitter and the
-  same no-NaN guarantee via a fallback factor.
+  vectorizes over the batch. Larger matrices run the same column-by-column
+  arithmetic (the same pivot clamp) in a ``lax.fori_loop`` over columns,
+  vectorized over the batch. They do not call LAPACK: on CPU, jaxlib's
+  batched LAPACK kernels (``syevd``, ``potrf``, ``geqrf``) split the batch
+  over XLA's thread pool and wait for it from a pool thread, and two such
+  kernels running at once on a 2-core machine deadlocked a vmapped-seed
+  training run (P-EMBRL on ``lidar_nav``, 5 seeds: no progress, both pool
+  threads waiting inside ``ParallelBatchMap`` under ``lapack_ssyevd_ffi``).
 """
 
 from __future__ import annotations
@@ -95,17 +101,35 @@ def _cholesky_unrolled(a: jax.Array, floor: jax.Array) -> jax.Array:
     return jnp.stack(rows, -2)
 
 
-def _cholesky_lapack(a: jax.Array, floor: jax.Array) -> jax.Array:
+def _column(a: jax.Array, j, axis: int) -> jax.Array:
+    """``a[..., :, j]`` (``axis=-1``) or ``a[..., j, :]`` (``axis=-2``) for a traced ``j``."""
+    return jax.lax.dynamic_index_in_dim(a, j, axis=axis, keepdims=False)
+
+
+def _cholesky_loop(a: jax.Array, floor: jax.Array) -> jax.Array:
+    # Right-looking: column j is the clamped pivot and the scaled column j of
+    # the trailing matrix, which then loses its outer product. Each entry gets
+    # the subtractions of the element loop above in the same order. One
+    # difference: below a clamped pivot the column is zero. Dividing by the
+    # clamped pivot's root, an indefinite input's entries grow with every
+    # column and overflow by D = 10 (float32); with the zero column the
+    # factor is that of a PSD matrix equal to the input on the leading block
+    # before the first clamped pivot. For a PSD input a clamped pivot is
+    # rounding, and its column is rounding too.
     n = a.shape[-1]
-    eye = jnp.broadcast_to(jnp.eye(n, dtype=a.dtype), a.shape)
-    f = floor[..., None, None]
-    chol = jnp.linalg.cholesky(a + f * eye)
-    # Indefinite input: fall back to the factor of the eigenvalue-clipped matrix.
-    evals, evecs = jnp.linalg.eigh(a)
-    clipped = (evecs * jnp.maximum(evals, floor[..., None])[..., None, :]) @ jnp.swapaxes(evecs, -1, -2)
-    fallback = jnp.linalg.cholesky(symmetrize(clipped) + f * eye)
-    ok = jnp.all(jnp.isfinite(chol), axis=(-2, -1), keepdims=True)
-    return jnp.where(ok, chol, fallback)
+    rows = jnp.arange(n)
+
+    def column(j, carry):
+        work, chol = carry
+        pivot = _column(_column(work, j, -1), j, -1)
+        d = jnp.sqrt(jnp.maximum(pivot, floor))
+        col = jnp.where(rows > j, _column(work, j, -1) / d[..., None], 0.0)
+        col = jnp.where((pivot >= floor)[..., None], col, 0.0)
+        work = work - col[..., :, None] * col[..., None, :]
+        col = jnp.where(rows == j, d[..., None], col)
+        return work, jnp.where(rows == j, col[..., :, None], chol)
+
+    return jax.lax.fori_loop(0, n, column, (a, jnp.zeros_like(a)))[1]
 
 
 def cholesky(a: ArrayLike) -> jax.Array:
@@ -122,7 +146,7 @@ def cholesky(a: ArrayLike) -> jax.Array:
     floor = _floor_eps(a.dtype) * _scale(a)
     if a.shape[-1] <= SMALL_DIM:
         return _cholesky_unrolled(a, floor)
-    return _cholesky_lapack(a, floor)
+    return _cholesky_loop(a, floor)
 
 
 def _forward_unrolled(chol: jax.Array, b: jax.Array) -> jax.Array:
@@ -148,6 +172,36 @@ def _backward_unrolled(chol: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.stack(xs, -2)
 
 
+def _forward_loop(chol: jax.Array, b: jax.Array) -> jax.Array:
+    # Column-oriented forward substitution: x_i is final once the columns
+    # before it have been subtracted (in the order of the loop above).
+    n = chol.shape[-1]
+    rows = jnp.arange(n)[:, None]
+
+    def row(i, carry):
+        b, x = carry
+        xi = _column(b, i, -2) / _column(_column(chol, i, -1), i, -1)[..., None]
+        b = b - jnp.where(rows > i, _column(chol, i, -1)[..., :, None], 0.0) * xi[..., None, :]
+        return b, jnp.where(rows == i, xi[..., None, :], x)
+
+    return jax.lax.fori_loop(0, n, row, (b, jnp.zeros_like(b)))[1]
+
+
+def _backward_loop(chol: jax.Array, b: jax.Array) -> jax.Array:
+    # Solves L^T x = b from the last row up; row i of L^T is column i of L.
+    n = chol.shape[-1]
+    rows = jnp.arange(n)[:, None]
+
+    def row(k, carry):
+        b, x = carry
+        i = n - 1 - k
+        xi = _column(b, i, -2) / _column(_column(chol, i, -1), i, -1)[..., None]
+        b = b - jnp.where(rows < i, _column(chol, i, -2)[..., :, None], 0.0) * xi[..., None, :]
+        return b, jnp.where(rows == i, xi[..., None, :], x)
+
+    return jax.lax.fori_loop(0, n, row, (b, jnp.zeros_like(b)))[1]
+
+
 def _broadcast(chol: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
     # Explicit broadcasting of the batch axes (the test suite forbids implicit
     # rank promotion, and the unrolled code indexes both arrays the same way).
@@ -168,7 +222,7 @@ def solve_lower(chol: ArrayLike, b: ArrayLike) -> jax.Array:
     chol, b = _broadcast(jnp.asarray(chol), jnp.asarray(b))
     if chol.shape[-1] <= SMALL_DIM:
         return _forward_unrolled(chol, b)
-    return jax.scipy.linalg.solve_triangular(chol, b, lower=True)
+    return _forward_loop(chol, b)
 
 
 def solve_lower_vec(chol: ArrayLike, x: ArrayLike) -> jax.Array:
@@ -189,8 +243,7 @@ def cho_solve(chol: ArrayLike, b: ArrayLike) -> jax.Array:
     chol, b = _broadcast(jnp.asarray(chol), jnp.asarray(b))
     if chol.shape[-1] <= SMALL_DIM:
         return _backward_unrolled(chol, _forward_unrolled(chol, b))
-    y = jax.scipy.linalg.solve_triangular(chol, b, lower=True)
-    return jax.scipy.linalg.solve_triangular(chol, y, lower=True, trans="T")
+    return _backward_loop(chol, _forward_loop(chol, b))
 
 
 def cho_solve_vec(chol: ArrayLike, x: ArrayLike) -> jax.Array:
