@@ -1,4 +1,4 @@
-"""Robust Cholesky and solves against NumPy, on both the unrolled and LAPACK paths."""
+"""Robust Cholesky and solves against NumPy, on both the unrolled (D <= SMALL_DIM) and loop paths."""
 
 import jax
 import jax.numpy as jnp

@@ -51,8 +51,8 @@ def test_log_likelihood_matches_joint_gaussian(x64):
     np.testing.assert_allclose(filt.log_likelihood, exact, rtol=1e-6)
 
 
-def test_larger_state_uses_lapack_path(x64):
-    # D = 10 > linalg.SMALL_DIM exercises the LAPACK branch of every solve.
+def test_larger_state_uses_the_loop_path(x64):
+    # D = 10 > linalg.SMALL_DIM exercises the fori_loop branch of every factor and solve.
     model, observations, actions = _linear_problem(4, state_dim=10, obs_dim=3, action_dim=2)
     ref = reference.kalman_reference(model, observations, actions)
     post = extended_kalman_smoother(reference.to_ssm(model), observations, actions)
