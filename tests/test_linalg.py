@@ -82,3 +82,13 @@ def test_mm_and_mv_match_matmul(x64, shape_a, shape_b):
     np.testing.assert_allclose(linalg.mm(a, b), a @ b, rtol=1e-12, atol=1e-12)
     x = rng.normal(size=shape_a[:-2] + shape_a[-1:])
     np.testing.assert_allclose(linalg.mv(a, x), (a @ x[..., None])[..., 0], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [3, linalg.SMALL_DIM + 2])
+def test_no_lapack_kernel_in_the_factor_or_the_solves(n):
+    # jaxlib's batched LAPACK kernels on CPU wait for XLA's thread pool from a pool
+    # thread; two at once deadlocked a vmapped-seed run on 2 cores (linalg's docstring).
+    a = jnp.asarray(_spd(np.random.default_rng(0), 5, n), jnp.float32)
+    b = jnp.ones((5, n, 2), jnp.float32)
+    text = jax.jit(lambda a, b: linalg.cho_solve(linalg.cholesky(a), b)).lower(a, b).as_text()
+    assert "custom_call" not in text
