@@ -334,19 +334,9 @@ def test_killed_run_resumes_to_the_same_metrics(finished, killed, damaged):
 
 
 CALLS_SCRIPT = """
-import hashlib, json, os, sys, tempfile
+import json, os, sys, tempfile
 from embrl_jax import cli
-
-def snapshot(folder):
-    out = {}
-    for dirpath, _, names in os.walk(folder):
-        for name in names:
-            path = os.path.join(dirpath, name)
-            with open(path, "rb") as f:
-                digest = hashlib.sha256(f.read()).hexdigest()
-            stat = os.stat(path)
-            out[os.path.relpath(path, folder)] = [stat.st_size, stat.st_mtime_ns, digest]
-    return out
+from tests.test_cli import _snapshot
 
 results = {}
 for name, (argv, watch) in json.loads(sys.argv[1]).items():  # one process: the imports and compilations are shared
@@ -363,7 +353,7 @@ for name, (argv, watch) in json.loads(sys.argv[1]).items():  # one process: the 
             os.dup2(saved[1], 2)
         out.seek(0)
         err.seek(0)
-        results[name] = [code, out.read(), err.read(), snapshot(watch) if watch else None]
+        results[name] = [code, out.read(), err.read(), _snapshot(watch) if watch else None]
 print(json.dumps(results))
 """
 
