@@ -31,8 +31,9 @@ score (method - random) / (TSR - random) with its 95% Fieller interval, the
 wall time of the invocations that trained it, compilation included, from
 the run folder's ``sessions.json``, and the machine), ``figure.png`` (evaluation return against real
 environment steps, mean and 95% t-interval over seeds, the random policy's
-return dashed) and ``setup.json`` (the commands, the code's commit, the
-settings of every method, the random return). ``fig1`` also writes
+return dashed) and ``setup.json`` (the commands, the commits that trained the
+runs, from their ``sessions.json``, the settings of every method, the random
+return). ``fig1`` also writes
 ``OUT/fig1/summary.csv`` (all five panels' rows) and ``OUT/fig1/figure.png``.
 
 Every method runs ``TrainConfig``'s defaults (our choices, see
@@ -335,6 +336,7 @@ class Finished(typing.NamedTuple):
     curve: typing.Any  # cli.plots.Curve over every outer step
     seconds: float
     machines: str
+    commits: tuple[str, ...] = ()  # the code that trained it, one per distinct invocation (sessions.json)
 
 
 def finished_runs(runs_root: str, name: str, panel: Panel, env, seeds: int, configs: dict) -> list[Finished]:
@@ -355,7 +357,8 @@ def finished_runs(runs_root: str, name: str, panel: Panel, env, seeds: int, conf
         sessions = _sessions(directory)
         seconds = float(sum(s.get("seconds") or 0.0 for s in sessions))
         machines = "; ".join(dict.fromkeys(s.get("machine", "") for s in sessions)) or "unknown"
-        out.append(Finished(method, directory, curve, seconds, machines))
+        commits = tuple(dict.fromkeys(s.get("commit") or "unknown" for s in sessions))
+        out.append(Finished(method, directory, curve, seconds, machines, commits))
     return out
 
 
@@ -457,8 +460,19 @@ def write_panel(out: str, name: str, panel: Panel, done: list[Finished], random:
     rows = summary_rows(name, panel, done, random)
     write_summary(os.path.join(folder, "summary.csv"), rows)
     plot_panels([(panel, done, random)], os.path.join(folder, "figure.png"))
-    runs.write_json(os.path.join(folder, "setup.json"), record)
+    runs.write_json(os.path.join(folder, "setup.json"), {**record, **trained_at(done)})
     return rows
+
+
+def trained_at(done: list[Finished]) -> dict:
+    """setup.json's ``commit`` (every commit that trained a shown run) and ``trained_at`` (per method).
+
+    The commit is the training code's, from the run folders' sessions.json, not the one that writes the
+    results folder: a rerun that keeps every run changes nothing there.
+    """
+    per_method = {f.method: list(f.commits) for f in done}
+    every = list(dict.fromkeys(c for commits in per_method.values() for c in commits))
+    return {"commit": "; ".join(every) or None, "trained_at": per_method}
 
 
 def _record(folder: str, setup: dict, command: str) -> dict:
@@ -471,7 +485,7 @@ def _record(folder: str, setup: dict, command: str) -> dict:
     commands = previous.get("commands", []) if previous.get("setup") == setup else []
     if command not in commands:
         commands = [*commands, command]
-    return {"setup": setup, "commands": commands, "commit": commit()}
+    return {"setup": setup, "commands": commands}
 
 
 def random_return(runs_root: str, name: str, env) -> float:
@@ -580,7 +594,12 @@ def main(argv=None) -> int:
         plot_panels([p[:3] for p in panels], os.path.join(folder, "figure.png"))
         setup = {"entry": args.entry, "panels": names, "seeds": args.seeds, "outer_steps": args.outer_steps,
                  "settings": sorted(args.set), "env_args": sorted(args.env_arg)}
-        runs.write_json(os.path.join(folder, "setup.json"), _record(folder, setup, command))
+        per_panel = {name: trained_at(finished) for name, (_, finished, *_) in zip(names, panels)}
+        every = dict.fromkeys(c for p in per_panel.values() if p["commit"] for c in p["commit"].split("; "))
+        runs.write_json(os.path.join(folder, "setup.json"), {
+            **_record(folder, setup, command), "commit": "; ".join(every) or None,
+            "trained_at": {name: p["trained_at"] for name, p in per_panel.items()},
+        })  # fmt: skip
     for *_, rows in panels:
         for r in rows:
             print(f"{r['entry']} " + ", ".join(f"{c}={_cell(r[c])}" for c in SUMMARY_COLUMNS[2:16]), flush=True)

@@ -62,7 +62,7 @@ def _check_results(panel, root):
 
 
 @pytest.mark.slow
-def test_fig1f_writes_its_results_and_resumes(tmp_path, capsys):
+def test_fig1f_writes_its_results_and_resumes(tmp_path, capsys, monkeypatch):
     out, root = tmp_path / "results", tmp_path / "runs"
     argv = ["fig1f", "--methods", "tsr", "--seeds", "2", "--outer-steps", "2", "--env-arg", "horizon=5",
             *tiny_settings(), "--out", str(out), "--runs", str(root)]  # fmt: skip
@@ -92,12 +92,18 @@ def test_fig1f_writes_its_results_and_resumes(tmp_path, capsys):
     assert killed["killed"] and killed["seconds"] >= 0 and (resumed["from_step"], resumed["to_step"]) == (1, 2)
     _check_results(out / "fig1f", runs_root)
 
-    # Finished: kept, nothing trained or rewritten in the run folders.
+    # Finished: kept, nothing trained or rewritten in the run folders, and setup.json still names the commit
+    # that trained the run, not the one that rewrote the results.
+    trained = [s["commit"] for s in json.loads(_read(runs_root / "tsr" / reproduce.SESSIONS))["sessions"]]
     before = _snapshot(root)
+    monkeypatch.setattr(reproduce, "commit", lambda: "later")
     assert reproduce.main(argv) == 0
     assert "fig1f tsr: kept" in capsys.readouterr().out
     assert _snapshot(root) == before
-    assert len(json.loads(_read(out / "fig1f" / "setup.json"))["commands"]) == 1
+    setup = json.loads(_read(out / "fig1f" / "setup.json"))
+    assert len(setup["commands"]) == 1
+    assert setup["trained_at"] == {"tsr": list(dict.fromkeys(c or "unknown" for c in trained))}
+    assert "later" not in json.dumps(setup)
 
     # Other settings for the same run folder are refused before anything is written.
     with pytest.raises(SystemExit, match="holds a run with other settings"):
@@ -124,6 +130,12 @@ def _finished(method, finals, steps=(100.0, 200.0)):
 
     returns = np.stack([np.zeros(len(finals)), np.asarray(finals, np.float64)], axis=1)
     return reproduce.Finished(method, "", Curve(method, "pendulum", np.asarray(steps), returns), 12.5, "cpu")
+
+
+def test_setup_names_the_commits_that_trained_the_runs():
+    done = [_finished("tsr", [1.0])._replace(commits=("abc", "def")), _finished("or", [1.0])._replace(commits=("abc",))]
+    assert reproduce.trained_at(done) == {"commit": "abc; def", "trained_at": {"tsr": ["abc", "def"], "or": ["abc"]}}
+    assert reproduce.trained_at([]) == {"commit": None, "trained_at": {}}
 
 
 def test_summary_rows_normalize_by_tsr():
