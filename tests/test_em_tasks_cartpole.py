@@ -7,7 +7,6 @@ import pytest
 import envs
 from embrl_jax import em, models
 from embrl_jax.filters.kalman import extended_kalman_smoother
-from tests.compiling import optimized_jit
 from tests.em_learning import dataset as _dataset
 
 
@@ -25,7 +24,7 @@ def test_prior_assisted_e_steps_on_occluded_cartpole():
     learned_ssm = models.dynamics_ssm(fresh.dynamics, env, noise=models.noise_cov(fresh.dynamics) + 1e-4 * jnp.eye(4))
     prior_filter = learned_ssm._replace(transition_fn=prior.transition_fn, transition_cov=prior.transition_cov + 1e-4 * jnp.eye(4))
 
-    @optimized_jit
+    @jax.jit
     def estimation_error(o, a):
         def err(ssm):
             means = jax.vmap(lambda o, a: extended_kalman_smoother(ssm, o, a).means)(o, a)
@@ -40,7 +39,7 @@ def test_prior_assisted_e_steps_on_occluded_cartpole():
     for name, prior_steps in (("scratch", 0), ("prior", 10**6)):
         config = em.EMConfig(prior_steps=prior_steps, **base)
 
-        @optimized_jit
+        @jax.jit  # compile-bound: the test takes 36 s at XLA's quick level, 67 s with optimized_jit
         def run(key):
             def _step(state, key):
                 """One model-learning step on all trajectories."""
@@ -52,7 +51,8 @@ def test_prior_assisted_e_steps_on_occluded_cartpole():
 
         state, _ = run(jax.random.key(2))
         errors[name] = float(em.one_step_error(state.dynamics, data.states, data.actions, clean))
-    # Measured: ~0.18 with the prior vs ~0.27 from scratch.
+    # Measured at XLA's quick level: 0.152 with the prior vs 0.208 from scratch (0.73x; at the default level
+    # about 0.18 vs 0.27).
     assert errors["prior"] < 0.85 * errors["scratch"], errors
 
 

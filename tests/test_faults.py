@@ -16,7 +16,6 @@ import pytest
 
 import envs
 from embrl_jax import em, sample_trajectory
-from tests.compiling import optimized_jit
 
 GATE = 25.0  # d^2 ~ chi^2_2 on a clean reading: P(d^2 > 25) = exp(-12.5) = 3.7e-6
 CARTPOLE = envs.make("occluded_cartpole")  # R = 1e-4 I, Q = 1e-6 I
@@ -85,7 +84,7 @@ def _held_out_errors(config, batches):
     """One-step error on held-out true states after ``LEARN_STEPS`` model-learning steps on each batch."""
     held_states, held = _random_action_batch(jax.random.key(1), 16, CARTPOLE.horizon)
 
-    @optimized_jit
+    @jax.jit  # compile-bound: 41 s for the test at XLA's quick level, 57 s with optimized_jit
     def learn(batch):
         def _step(state, key):
             """One model-learning step on the batch."""
@@ -98,19 +97,25 @@ def _held_out_errors(config, batches):
     return [learn(batch) for batch in batches]
 
 
+def _glitched_cartpole():
+    """Issue 18's batch at half its size: 8 random-action trajectories, o[3, 40] = 100 and o[5, 70, 1] = -50."""
+    _, clean = _random_action_batch(jax.random.key(0), 8, CARTPOLE.horizon)
+    return clean, clean._replace(observations=clean.observations.at[3, 40].set(100.0).at[5, 70, 1].set(-50.0))
+
+
 @pytest.mark.slow
 def test_gate_keeps_ek_embrl_learning_through_glitches():
     # Issue 18's case at half its size: 8 random-action trajectories (808 readings,
     # R = 1e-4 I), o[3, 40] = 100 and o[5, 70, 1] = -50, EMConfig(estimator="ekf").
-    # Measured (held-out one-step error on true states after 5 steps): clean 0.2387,
-    # glitched 7.579 without the gate (8.519 at XLA's quick level); with it, clean
-    # 0.2190 and glitched 0.2204 (gated per step: 31, 2, 2, 2, 2). The gate moves the clean error by 8.3%
+    # Measured (held-out one-step error on true states after 5 steps, at XLA's quick
+    # level, as the test compiles): clean 0.2387, glitched 8.889 without the gate
+    # (7.579 at XLA's default level); with it, clean 0.2190 and glitched 0.2204
+    # (gated per step: 31, 2, 2, 2, 2). The gate moves the clean error by 8.3%
     # because the untrained model's first E-step gates about 30 clean readings (its
     # predictive S is too small) and the model then fits a little better; the issue's
     # bound is 10% (the run is deterministic on a CPU, so the 1.7-point margin covers
     # rounding, not seeds); the glitched/clean ratio bound is 1.5 (measured 0.92).
-    _, clean = _random_action_batch(jax.random.key(0), 8, CARTPOLE.horizon)
-    glitched = clean._replace(observations=clean.observations.at[3, 40].set(100.0).at[5, 70, 1].set(-50.0))
+    clean, glitched = _glitched_cartpole()
     plain = em.EMConfig(estimator="ekf")
     (clean_plain, _), (glitched_plain, _) = _held_out_errors(plain, [clean, glitched])
     gated = dataclasses.replace(plain, outlier_threshold=GATE)
@@ -119,6 +124,31 @@ def test_gate_keeps_ek_embrl_learning_through_glitches():
     assert float(glitched_gated) < 1.5 * float(clean_plain)
     assert abs(float(clean_gated) / float(clean_plain) - 1.0) < 0.1
     assert int(infos.num_gated[-1]) >= 2 and int(np.sum(infos.num_dropped)) == 0
+
+
+@pytest.mark.slow
+def test_gate_keeps_p_embrl_learning_through_glitches():
+    # The same batch and bounds with EMConfig(estimator="pf") (N = 256, M = 32).
+    # Measured at XLA's quick level, as the test compiles: clean 0.2189 without the
+    # gate; with it, clean 0.2020 (-7.7%; -0.8% at XLA's default level, where the
+    # particle runs round differently) and glitched 0.2018. P-EMBRL without the
+    # gate is hurt far less than EK-EMBRL (glitched 0.2127 against clean 0.2073 at
+    # the default level; not asserted): a reading far from every particle
+    # collapses the weights for one step, and the other smoothed trajectories
+    # carry the fit. The particle gate, which trusts the cloud's spread
+    # (``embrl_jax/filters/particle.py``), gates most clean readings of the
+    # untrained model: 607 of the 808 in the first step's last E-step, 277 in the
+    # fifth (the EKF's gate: 31, then 2). The learned model is no worse for it on
+    # this batch, which is what is asserted.
+    clean, glitched = _glitched_cartpole()
+    plain = em.EMConfig(estimator="pf")
+    ((clean_plain, _),) = _held_out_errors(plain, [clean])
+    gated = dataclasses.replace(plain, outlier_threshold=GATE)
+    (clean_gated, clean_infos), (glitched_gated, infos) = _held_out_errors(gated, [clean, glitched])
+    assert float(glitched_gated) < 1.5 * float(clean_plain)
+    assert abs(float(clean_gated) / float(clean_plain) - 1.0) < 0.1
+    assert int(infos.num_gated[-1]) >= 2
+    assert int(np.sum(infos.num_dropped)) == 0 and int(np.sum(clean_infos.num_dropped)) == 0
 
 
 # ---------------------------------------------------------------------------
