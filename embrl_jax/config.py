@@ -122,7 +122,7 @@ class EMConfig:
       prior_steps: the first E-step per batch uses the prior model during the first K model-learning steps (§V-F).
       reward_steps: Adam steps on the reward model per model-learning step, where the reward is learned.
       reward_learning_rate: their step size; 3e-3 fits the reward MLP within those 50 steps.
-      outlier_threshold: the E-step filters' gate on the innovation's squared Mahalanobis distance, 25 say; None (off) is the paper's.
+      outlier_threshold: the E-step's and the policy's filters' gate on the innovation's squared Mahalanobis distance, 25 say; None: off.
 
     How the gates read (our reading of points the paper leaves open): the
     first M-step after an E-step is accepted iff F(q', phi') - F(q, phi) >=

@@ -242,26 +242,14 @@ def test_a_non_finite_candidate_is_counted():
 # A whole training run with a glitched sensor
 
 
-@dataclasses.dataclass(frozen=True)
-class _GlitchyPendulum(type(envs.make("pendulum"))):
-    """The pendulum whose sensor returns 100 in every entry with probability ``glitch_rate`` per reading."""
-
-    glitch_rate: float = 0.02
-
-    def observe(self, key, state):
-        key_sensor, key_glitch = jax.random.split(key)
-        observation = super().observe(key_sensor, state)
-        glitch = jax.random.uniform(key_glitch) < self.glitch_rate
-        return jnp.where(glitch, jnp.full_like(observation, 100.0), observation)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("outlier_threshold", [GATE, None])
 def test_a_run_with_glitched_episodes_finishes_finite(outlier_threshold):
     from embrl_jax.train import Metrics, make_train
+    from experiments.faults import glitching
     from tests.test_train import TINY
 
-    env = _GlitchyPendulum(horizon=10)
+    env = glitching(envs.make("pendulum", horizon=10), 0.02)  # every entry of a reading set to 100
     em_config = dataclasses.replace(TINY.em, outlier_threshold=outlier_threshold)
     config = dataclasses.replace(TINY, method="ek-embrl", num_outer_steps=3, buffer_capacity=8, em=em_config)
     state, metrics = jax.jit(make_train(env, config))(jax.random.key(0))

@@ -131,6 +131,27 @@ def test_tsr_runs_through_the_chosen_filter(cartpole):
     assert particles.particles.shape == (TINY.execution_particles, env.state_dim)
 
 
+@pytest.mark.parametrize("execution_filter", ["ekf", "pf"])
+def test_policy_filter_gates_outliers_with_the_e_steps_threshold(cartpole, execution_filter):
+    """With EMConfig.outlier_threshold the online filter treats a glitch as a missing reading; without it, not."""
+    env, data = cartpole
+    o0, a, o1 = data.observations[0, 0], data.actions[0, 0], data.observations[0, 1]
+    summaries = {}
+    for threshold, reading in ((None, o1), (None, o1 + 100.0), (25.0, o1 + 100.0), (25.0, jnp.full_like(o1, jnp.nan))):
+        em_config = dataclasses.replace(TINY.em, outlier_threshold=threshold)
+        config = dataclasses.replace(TINY, method="po-1", execution_filter=execution_filter, em=em_config)
+        online = make_learner(env, config).online_filter(())
+        belief = online.step(jax.random.key(1), online.init(jax.random.key(0), o0), a, reading)
+        summaries[threshold, "glitch" if np.all(reading > 50) else "nan" if np.all(np.isnan(reading)) else "clean"] = (
+            np.asarray(online.summary(belief)))
+    # Gated, the glitch is the missing reading (same keys, so the same particles); ungated it moves the belief:
+    # the EKF's by more than 0.1, the particles' by about 2e-3 (measured; the weights collapse onto the
+    # particle nearest the glitch).
+    np.testing.assert_allclose(summaries[25.0, "glitch"], summaries[25.0, "nan"], rtol=1e-6, atol=1e-6)
+    moved = np.max(np.abs(summaries[None, "glitch"] - summaries[None, "clean"]))
+    assert moved > (0.1 if execution_filter == "ekf" else 1e-4), moved
+
+
 @pytest.mark.parametrize(
     "env_name, changes, message",
     [

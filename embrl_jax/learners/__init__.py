@@ -18,12 +18,19 @@ from embrl_jax.learners.base import LearnInfo, ModelLearner
 
 
 def _execution(env, config, default: str) -> Callable:
-    """``ssm -> OnlineFilter``: ``config.execution_filter``, or the method's ``default`` (``"pf"``/``"ekf"``)."""
+    """``ssm -> OnlineFilter``: ``config.execution_filter``, or the method's ``default`` (``"pf"``/``"ekf"``).
+
+    The filter gates outliers with the E-step's ``EMConfig.outlier_threshold`` (off by default): a glitched
+    reading the model learning treats as missing does not jolt the belief the policy acts on either.
+    """
     kind = default if config.execution_filter == "default" else config.execution_filter
+    threshold = config.em_config.outlier_threshold
     if kind == "ekf":
-        return online.ekf
+        return lambda ssm: online.ekf(ssm, outlier_threshold=threshold)
     log_prob = getattr(env, "observation_log_prob", None)
-    return lambda ssm: online.particle(ssm, config.execution_particles, observation_log_prob=log_prob)
+    return lambda ssm: online.particle(
+        ssm, config.execution_particles, observation_log_prob=log_prob, outlier_threshold=threshold
+    )
 
 
 def _on_observations(config) -> None:
