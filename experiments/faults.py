@@ -57,7 +57,7 @@ def glitching(env, rate: float, value: float = GLITCH_VALUE):
     return Glitching(**fields)
 
 
-RUNS = (("clean", None), ("clean", "gate"), ("glitching", None), ("glitching", "gate"))
+RUNS = (("clean", None), ("glitching", None), ("glitching", "gate"), ("clean", "gate"))
 
 
 def _label(sensor: str, gate: str | None) -> str:
