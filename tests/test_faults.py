@@ -16,6 +16,7 @@ import pytest
 
 import envs
 from embrl_jax import em, sample_trajectory
+from embrl_jax.config import TRAIN_EM
 
 GATE = 25.0  # d^2 ~ chi^2_2 on a clean reading: P(d^2 > 25) = exp(-12.5) = 3.7e-6
 CARTPOLE = envs.make("occluded_cartpole")  # R = 1e-4 I, Q = 1e-6 I
@@ -128,20 +129,21 @@ def test_gate_keeps_ek_embrl_learning_through_glitches():
 
 @pytest.mark.slow
 def test_gate_keeps_p_embrl_learning_through_glitches():
-    # The same batch and bounds with EMConfig(estimator="pf") (N = 256, M = 32).
-    # Measured at XLA's quick level, as the test compiles: clean 0.2189 without the
-    # gate; with it, clean 0.2020 (-7.7%; -0.8% at XLA's default level, where the
-    # particle runs round differently) and glitched 0.2018. P-EMBRL without the
-    # gate is hurt far less than EK-EMBRL (glitched 0.2127 against clean 0.2073 at
-    # the default level; not asserted): a reading far from every particle
-    # collapses the weights for one step, and the other smoothed trajectories
-    # carry the fit. The particle gate, which trusts the cloud's spread
-    # (``embrl_jax/filters/particle.py``), gates most clean readings of the
-    # untrained model: 607 of the 808 in the first step's last E-step, 277 in the
-    # fifth (the EKF's gate: 31, then 2). The learned model is no worse for it on
-    # this batch, which is what is asserted.
+    # The same batch and bounds with the training loop's P-EMBRL settings
+    # (TRAIN_EM: N = 256, M = 32, M-steps on 8 of the 32). Measured at XLA's quick
+    # level, as the test compiles: clean 0.2164 without the gate; with it, clean
+    # 0.2149 (-0.7%) and glitched 0.2151. (With EMConfig(estimator="pf"), every
+    # M-step on all 32: clean 0.2189, gated 0.2020 (-7.7%), glitched gated 0.2018.)
+    # P-EMBRL without the gate is hurt far less than EK-EMBRL on this batch (0.2127
+    # against 0.2073 with EMConfig(estimator="pf") at XLA's default level; not
+    # asserted): a reading far from every particle collapses the weights for one
+    # step, and the other smoothed trajectories carry the fit. The particle gate,
+    # which trusts the cloud's spread (``embrl_jax/filters/particle.py``), gates
+    # most clean readings of the untrained model: 570 of the 808 in the first
+    # step's last E-step, 218 in the fifth (the EKF's gate: 31, then 2). The
+    # learned model is no worse for it on this batch, which is what is asserted.
     clean, glitched = _glitched_cartpole()
-    plain = em.EMConfig(estimator="pf")
+    plain = TRAIN_EM
     ((clean_plain, _),) = _held_out_errors(plain, [clean])
     gated = dataclasses.replace(plain, outlier_threshold=GATE)
     (clean_gated, clean_infos), (glitched_gated, infos) = _held_out_errors(gated, [clean, glitched])
