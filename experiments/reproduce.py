@@ -594,12 +594,10 @@ def main(argv=None) -> int:
         plot_panels([p[:3] for p in panels], os.path.join(folder, "figure.png"))
         setup = {"entry": args.entry, "panels": names, "seeds": args.seeds, "outer_steps": args.outer_steps,
                  "settings": sorted(args.set), "env_args": sorted(args.env_arg)}
-        per_panel = {name: trained_at(finished) for name, (_, finished, *_) in zip(names, panels)}
-        every = dict.fromkeys(c for p in per_panel.values() if p["commit"] for c in p["commit"].split("; "))
-        runs.write_json(os.path.join(folder, "setup.json"), {
-            **_record(folder, setup, command), "commit": "; ".join(every) or None,
-            "trained_at": {name: p["trained_at"] for name, p in per_panel.items()},
-        })  # fmt: skip
+        every = "; ".join(dict.fromkeys(c for _, finished, *_ in panels for f in finished for c in f.commits))
+        per_panel = {name: trained_at(finished)["trained_at"] for name, (_, finished, *_) in zip(names, panels)}
+        runs.write_json(os.path.join(folder, "setup.json"),
+                        {**_record(folder, setup, command), "commit": every or None, "trained_at": per_panel})
     for *_, rows in panels:
         for r in rows:
             print(f"{r['entry']} " + ", ".join(f"{c}={_cell(r[c])}" for c in SUMMARY_COLUMNS[2:16]), flush=True)
