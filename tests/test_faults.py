@@ -17,6 +17,7 @@ import pytest
 import envs
 from embrl_jax import em, sample_trajectory
 from embrl_jax.config import TRAIN_EM
+from tests.compiling import optimized_jit
 
 GATE = 25.0  # d^2 ~ chi^2_2 on a clean reading: P(d^2 > 25) = exp(-12.5) = 3.7e-6
 CARTPOLE = envs.make("occluded_cartpole")  # R = 1e-4 I, Q = 1e-6 I
@@ -81,11 +82,18 @@ def test_gated_e_step_treats_a_glitch_as_missing(estimator):
 LEARN_STEPS = 5
 
 
-def _held_out_errors(config, batches):
-    """One-step error on held-out true states after ``LEARN_STEPS`` model-learning steps on each batch."""
+def _held_out_errors(config, batches, jit=jax.jit):
+    """One-step error on held-out true states after ``LEARN_STEPS`` model-learning steps on each batch.
+
+    ``jit``: ``jax.jit`` (XLA's quick level) where compiling dominates, as for
+    EK-EMBRL (41 s for its test against 57 s with ``optimized_jit``);
+    ``optimized_jit`` where running does, as for P-EMBRL at the training
+    settings (one run of 5 steps: 18.7 s at the quick level, 3.4 s optimized,
+    for 10 s more compiling; its test 55 s against about 70 s, ``-n 0``).
+    """
     held_states, held = _random_action_batch(jax.random.key(1), 16, CARTPOLE.horizon)
 
-    @jax.jit  # compile-bound: 41 s for the test at XLA's quick level, 57 s with optimized_jit
+    @jit
     def learn(batch):
         def _step(state, key):
             """One model-learning step on the batch."""
@@ -130,23 +138,25 @@ def test_gate_keeps_ek_embrl_learning_through_glitches():
 @pytest.mark.slow
 def test_gate_keeps_p_embrl_learning_through_glitches():
     # The same batch and bounds with the training loop's P-EMBRL settings
-    # (TRAIN_EM: N = 256, M = 32, M-steps on 8 of the 32). Measured at XLA's quick
-    # level, as the test compiles: clean 0.2164 without the gate; with it, clean
-    # 0.2149 (-0.7%) and glitched 0.2151. (With EMConfig(estimator="pf"), every
+    # (TRAIN_EM: N = 256, M = 32, M-steps on 8 of the 32). Measured at XLA's default
+    # level, as the test compiles (jax 0.10.2): clean 0.2120 without the gate; with
+    # it, clean 0.2096 (-1.1%) and glitched 0.2158. (At the quick level, jax 0.10.2:
+    # clean 0.2306, gated 0.2145 (-7%); an earlier jax: 0.2164, 0.2149 (-0.7%), so
+    # the clean change is sensitive to rounding. With EMConfig(estimator="pf"), every
     # M-step on all 32: clean 0.2189, gated 0.2020 (-7.7%), glitched gated 0.2018.)
     # P-EMBRL without the gate is hurt far less than EK-EMBRL on this batch (0.2127
     # against 0.2073 with EMConfig(estimator="pf") at XLA's default level; not
     # asserted): a reading far from every particle collapses the weights for one
     # step, and the other smoothed trajectories carry the fit. The particle gate,
     # which trusts the cloud's spread (``embrl_jax/filters/particle.py``), gates
-    # most clean readings of the untrained model: 570 of the 808 in the first
-    # step's last E-step, 218 in the fifth (the EKF's gate: 31, then 2). The
+    # most clean readings of the untrained model: 569 of the 808 in the first
+    # step's last E-step, 160 in the fifth (the EKF's gate: 31, then 2). The
     # learned model is no worse for it on this batch, which is what is asserted.
     clean, glitched = _glitched_cartpole()
     plain = TRAIN_EM
-    ((clean_plain, _),) = _held_out_errors(plain, [clean])
+    ((clean_plain, _),) = _held_out_errors(plain, [clean], optimized_jit)
     gated = dataclasses.replace(plain, outlier_threshold=GATE)
-    (clean_gated, clean_infos), (glitched_gated, infos) = _held_out_errors(gated, [clean, glitched])
+    (clean_gated, clean_infos), (glitched_gated, infos) = _held_out_errors(gated, [clean, glitched], optimized_jit)
     assert float(glitched_gated) < 1.5 * float(clean_plain)
     assert abs(float(clean_gated) / float(clean_plain) - 1.0) < 0.1
     assert int(infos.num_gated[-1]) >= 2
