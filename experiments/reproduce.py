@@ -57,7 +57,6 @@ import json
 import math
 import os
 import shutil
-import subprocess
 import sys
 import time
 import typing
@@ -71,6 +70,7 @@ from embrl_jax import cli, rollout
 from embrl_jax.cli import flags, plans, plots, runs
 from embrl_jax.stats import mean_interval, t_quantile
 from embrl_jax.train import TrainConfig
+from experiments import commit
 
 SEEDS = 5  # the issue's minimum on a 2-core CPU; the paper runs 30 (--seeds 30, for a GPU)
 RANDOM_KEY, RANDOM_EPISODES = 123, 64  # as experiments.compare
@@ -284,16 +284,6 @@ def machine() -> str:
     """``benchmarks.timing.machine()``, with the accelerator's name where there is one."""
     device = jax.devices()[0]
     return describe_machine() if device.platform == "cpu" else f"{describe_machine()}, {device.device_kind}"
-
-
-def commit() -> str | None:
-    """``git describe --always --dirty`` of the code that runs, or None outside a git checkout."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    try:
-        done = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=here, capture_output=True, text=True)
-    except OSError:
-        return None
-    return (done.stdout.strip() or None) if done.returncode == 0 else None
 
 
 def _done_steps(directory: str, seeds: int) -> int:

@@ -42,7 +42,8 @@ Writes to ``--out`` (default ``results/table3``, ``results/table3/prealigned``
 with ``--prealign``): ``runs.csv`` (one row per dataset, run and method:
 ``dataset, run, method, return, wall``, then the filter's estimation error,
 the one-step model error on the dataset's true states, the final ELBO,
-accepted-update fraction, smoothed fraction and last PPO return), ``steps.csv``
+accepted-update fraction, smoothed fraction, last PPO return and the
+``commit`` of the code that ran it), ``steps.csv``
 (per model-learning step: ELBO, accepted fraction, smoothed fraction),
 ``summary.csv`` (per method: mean, 95% Student-t half-width, median, min,
 max of the returns over all runs, the normalized score (mean - random) /
@@ -83,7 +84,7 @@ from embrl_jax.offline import OFFLINE_MODEL_STEPS, OFFLINE_PPO_UPDATES, collect_
 from embrl_jax.rollout import random_rollouts
 from embrl_jax.stats import mean_interval
 from envs.landmark_aligned import aligned, prealign
-from experiments import positive_int
+from experiments import commit, positive_int
 
 TASK = "landmark_nav"
 METHODS = ("p-embrl", "tsr", "or", "ror")
@@ -96,7 +97,7 @@ SMOOTHING_METHODS = ("p-embrl", "ek-embrl", "ek-embrl-1", "ek-embrl-2")  # learn
 
 RUN_COLUMNS = (
     "dataset", "run", "method", "return", "wall",
-    "estimation_error", "model_error", "elbo", "accept_rate", "smoothed_fraction", "ppo_return",
+    "estimation_error", "model_error", "elbo", "accept_rate", "smoothed_fraction", "ppo_return", "commit",
 )  # fmt: skip
 STEP_COLUMNS = ("dataset", "run", "method", "step", "elbo", "accept_rate", "smoothed_fraction")
 SUMMARY_COLUMNS = (
@@ -200,7 +201,8 @@ def _open_record(out: str, setup: dict, configs: dict, command: str) -> dict:
         if record["configs"].get(name, text) != text:
             raise SystemExit(f"{path} holds {name!r} with another config: pass another --out")
         record["configs"][name] = text
-    record["commands"].append(command)
+    if command not in record["commands"]:  # a resumed run lists its command once
+        record["commands"].append(command)
     record["machine"] = machine()
     return record
 
@@ -217,8 +219,8 @@ def choice_steps(config: TrainConfig) -> int:
     return config.model_steps if limit is None else min(limit, config.model_steps)
 
 
-def _block_rows(dataset: int, name: str, config: TrainConfig, metrics, wall: float) -> tuple[list, list]:
-    """``runs.csv`` and ``steps.csv`` rows of one (dataset, method) block's vmapped metrics."""
+def _block_rows(dataset: int, name: str, config: TrainConfig, metrics, wall: float, code: str | None) -> tuple[list, list]:
+    """``runs.csv`` and ``steps.csv`` rows of one (dataset, method) block's vmapped metrics; ``code``: its commit."""
     m = jax.tree.map(np.asarray, metrics)
     window = choice_steps(config)
     runs, steps = [], []
@@ -229,7 +231,7 @@ def _block_rows(dataset: int, name: str, config: TrainConfig, metrics, wall: flo
             "wall": wall / m.returns.shape[0], "estimation_error": float(m.estimation_error[r]),
             "model_error": float(m.model_error[r]), "elbo": float(m.elbo[r, -1]),
             "accept_rate": float(np.mean(m.accept_rate[r])), "smoothed_fraction": fraction,
-            "ppo_return": float(m.ppo_return[r]),
+            "ppo_return": float(m.ppo_return[r]), "commit": code or "unknown",
         })  # fmt: skip
         for s in range(m.elbo.shape[1]):
             steps.append({
@@ -317,7 +319,7 @@ def run(args, arms: dict[str, TrainConfig], title: str, default_out: str, comman
         jax.random.key(123)))
     paths = {name: os.path.join(out, name) for name in ("runs.csv", "steps.csv", "summary.csv", "table.md")}
     rows, steps = _read_csv(paths["runs.csv"]), _read_csv(paths["steps.csv"])
-    compiled = {}
+    compiled, code = {}, commit()
     for d in range(num_datasets):
         data = None
         for name, cfg in arms.items():
@@ -330,7 +332,7 @@ def run(args, arms: dict[str, TrainConfig], title: str, default_out: str, comman
             _, metrics = compiled[name](_run_keys(d, runs), data)
             metrics = jax.block_until_ready(metrics)
             wall = time.perf_counter() - start
-            new_runs, new_steps = _block_rows(d, name, cfg, metrics, wall)
+            new_runs, new_steps = _block_rows(d, name, cfg, metrics, wall, code)
             keep = lambda r: not (int(r["dataset"]) == d and r["method"] == name)
             rows = [r for r in rows if keep(r)] + new_runs
             steps = [r for r in steps if keep(r)] + new_steps
@@ -341,9 +343,10 @@ def run(args, arms: dict[str, TrainConfig], title: str, default_out: str, comman
             print(f"dataset {d} {name}: returns {[round(r['return'], 3) for r in new_runs]} ({wall:.0f} s)", flush=True)
     summary = summarize(rows, random_returns)
     _write_csv(paths["summary.csv"], SUMMARY_COLUMNS, summary)
+    commits = ", ".join(dict.fromkeys(r.get("commit") or "unknown" for r in rows))
     notes = [
         f"`{c}`" for c in record["commands"]
-    ] + [
+    ] + [f"Commits that produced the runs (`runs.csv`'s `commit`): {commits}."] + [
         f"{num_datasets} datasets x {runs} runs; {args.trajectories} trajectories of {env.horizon} steps per dataset; "
         f"{args.model_steps} model-learning steps, {args.ppo_updates} PPO updates; prealign={args.prealign}; "
         f"random: {RANDOM_EPISODES} uniformly random-action episodes. Machine: {record['machine']}.",
