@@ -219,7 +219,9 @@ def choice_steps(config: TrainConfig) -> int:
     return config.model_steps if limit is None else min(limit, config.model_steps)
 
 
-def _block_rows(dataset: int, name: str, config: TrainConfig, metrics, wall: float, code: str | None) -> tuple[list, list]:
+def _block_rows(
+    dataset: int, name: str, config: TrainConfig, metrics, wall: float, code: str | None
+) -> tuple[list, list]:
     """``runs.csv`` and ``steps.csv`` rows of one (dataset, method) block's vmapped metrics; ``code``: its commit."""
     m = jax.tree.map(np.asarray, metrics)
     window = choice_steps(config)
