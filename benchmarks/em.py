@@ -1,6 +1,6 @@
 """Time per EMBRL model-learning step on pendulum, both estimators, and its scaling in N and T.
 
-    python -m benchmarks.em [--repeats 5] [--only ratio]
+    python -m benchmarks.em [--repeats 5] [--only ratio|scaling|parts]
 
 One model-learning step = ``em_iterations`` E-steps (filter + smoother +
 gated selection on B trajectories) and ``m_steps`` gated M-steps each
@@ -14,6 +14,13 @@ same batch (B = 16, T = 100, the training run's N = 256 and M = 32, the
 same number of gradient steps), with the M-step using all M smoothed
 trajectories or a subset of ``m_step_samples`` each (``EMConfig``); the
 steps are timed interleaved, so the ratios hold on a loaded machine.
+
+``--only parts`` splits the training loop's P-EMBRL step (``TRAIN_EM``: N =
+256, M = 32, M-steps on 8 of the 32; B = 16, T = 100) into its E-step (the
+bootstrap filter, then the backward-simulation smoother, then both
+candidates' ELBOs), timed interleaved with the whole step; the M-steps' share
+is the step less ``em_iterations`` E-steps (the E-steps of later iterations
+run on other models, at about the same cost).
 """
 
 from __future__ import annotations
@@ -25,7 +32,11 @@ import jax
 
 import envs
 from benchmarks.timing import compile_seconds, interleaved_medians, machine
-from embrl_jax import em
+import jax.numpy as jnp
+
+from embrl_jax import em, models
+from embrl_jax.config import TRAIN_EM
+from embrl_jax.filters.particle import backward_simulation_smoother, bootstrap_particle_filter
 from embrl_jax.rollout import rollout
 
 
@@ -78,12 +89,53 @@ def ratio_table(repeats: int, samples=(None, 16, 8, 4)) -> None:
     print()
 
 
+def parts_table(repeats: int) -> None:
+    """The training loop's P-EMBRL step and its E-step's parts on one batch, interleaved."""
+    env = envs.make("pendulum")
+    data = _data(env, 16, 100)
+    config = TRAIN_EM
+    state = em.em_init(jax.random.key(1), env, config)
+    ssm = models.dynamics_ssm(state.dynamics, env)
+    selected = jnp.asarray(True)
+
+    def pf(k, o, a):
+        return bootstrap_particle_filter(k, ssm, o, a, config.num_particles, config.resampling, config.ess_threshold)
+
+    def per_trajectory(fn):
+        return lambda key: jax.vmap(fn)(jax.random.split(key, data.actions.shape[0]), data.observations, data.actions)
+
+    parts = {
+        "model-learning step": lambda k: em.model_learning_step(k, state, data, env, config),
+        "one E-step (16 trajectories)": per_trajectory(lambda k, o, a: em.e_step(k, ssm, ssm, o, a, config, selected)),
+        "E-step part: the bootstrap filter": per_trajectory(lambda k, o, a: pf(k, o, a).log_likelihood),
+        "E-step part: filter + backward simulation": per_trajectory(
+            lambda k, o, a: backward_simulation_smoother(k, ssm, pf(k, o, a), a, config.num_smoothed)
+        ),
+    }
+    key, fns, compile_times = jax.random.key(2), {}, {}
+    for name, fn in parts.items():
+        compile_times[name], compiled = compile_seconds(jax.jit(fn), key)
+        fns[name] = lambda c=compiled: c(key)
+    medians = interleaved_medians(fns, repeats)
+    print(f"| part (N = {config.num_particles}, M = {config.num_smoothed}) | compile (s) | run (s) |")
+    print("|---|---|---|")
+    for name, run in medians.items():
+        print(f"| {name} | {compile_times[name]:.1f} | {run:.3f} |")
+    rest = medians["model-learning step"] - config.em_iterations * medians["one E-step (16 trajectories)"]
+    print(f"| M-steps and the rest (step - {config.em_iterations} E-steps) | | {rest:.3f} |", flush=True)
+    print()
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--only", choices=("ratio", "scaling"), default=None)
+    parser.add_argument("--only", choices=("ratio", "scaling", "parts"), default=None)
     args = parser.parse_args()
     print(f"machine: {machine()}; B = 16 trajectories, median of {args.repeats} repeats\n")
+    if args.only in (None, "parts"):
+        parts_table(args.repeats)
+    if args.only == "parts":
+        return
     if args.only != "scaling":
         ratio_table(args.repeats)
     if args.only == "ratio":
