@@ -29,11 +29,10 @@ import argparse
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 
 import envs
 from benchmarks.timing import compile_seconds, interleaved_medians, machine
-import jax.numpy as jnp
-
 from embrl_jax import em, models
 from embrl_jax.config import TRAIN_EM
 from embrl_jax.filters.particle import backward_simulation_smoother, bootstrap_particle_filter
