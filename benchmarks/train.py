@@ -20,6 +20,7 @@ import envs
 from benchmarks.timing import block, compile_seconds, interleaved_medians, machine
 from embrl_jax import em, models, ppo
 from embrl_jax.mdp import mdp_from_ssm
+from embrl_jax.learners import make_learner
 from embrl_jax.rollout import random_rollouts
 from embrl_jax.train import TrainConfig, make_train
 
@@ -47,23 +48,22 @@ def ppo_throughput(env, config, repeats):
 def part_scaling(env, config, seeds, repeats):
     """Seconds of one model-learning step and one ``ppo_train`` call, plain and vmapped over 1 and ``seeds`` seeds.
 
-    The model step runs on a batch of random-action trajectories; the PPO call
-    in the MDP of a freshly initialized model. Returns ``{part: (t_plain, t1,
-    tn)}``: one seed without vmap, one seed under vmap, ``seeds`` seeds under
-    vmap.
+    Both go through the method's learner (``embrl_jax.learners``), as the
+    training loop does: the model step is its ``step`` on a batch of
+    random-action trajectories (for TSR a regression on the true states, for
+    P-EMBRL the EM step), the PPO call runs in the ``mdp`` of a freshly
+    initialized model. Returns ``{part: (t_plain, t1, tn)}``: one seed without
+    vmap, one seed under vmap, ``seeds`` seeds under vmap.
     """
     data = random_rollouts(env, jax.random.key(4), config.batch_size)
-    batch = em.Batch(data.observations, data.actions, data.rewards)
-    em_config = config.em_config
+    learner = make_learner(env, config)
 
     def model_step(key):
-        state = em.em_init(key, env, em_config)
-        return em.model_learning_step(jax.random.fold_in(key, 1), state, batch, env, em_config)
+        return learner.step(jax.random.fold_in(key, 1), learner.init(key), data)
 
     def ppo_call(key):
-        model = em.em_init(key, env, em_config)
-        mdp = mdp_from_ssm(models.dynamics_ssm(model.dynamics, env), env.reward, env.horizon, env.action_low, env.action_high)
-        return ppo.ppo_train(jax.random.fold_in(key, 1), ppo.ppo_init(key, config.ppo, env.state_dim, env.action_dim), mdp, config.ppo)
+        policy = ppo.ppo_init(key, config.ppo, learner.policy_dim, env.action_dim)
+        return ppo.ppo_train(jax.random.fold_in(key, 1), policy, learner.mdp(learner.init(key)), config.ppo)
 
     out = {}
     for name, fn in (("model-learning step", model_step), ("ppo_train call", ppo_call)):
