@@ -18,8 +18,7 @@ import jax
 
 import envs
 from benchmarks.timing import block, compile_seconds, interleaved_medians, machine
-from embrl_jax import em, models, ppo
-from embrl_jax.mdp import mdp_from_ssm
+from embrl_jax import ppo
 from embrl_jax.learners import make_learner
 from embrl_jax.rollout import random_rollouts
 from embrl_jax.train import TrainConfig, make_train
@@ -33,10 +32,9 @@ def time_run(env, config, seeds, repeats):
 
 
 def ppo_throughput(env, config, repeats):
-    model = em.em_init(jax.random.key(1), env, config.em_config)
-    ssm = models.dynamics_ssm(model.dynamics, env)
-    mdp = mdp_from_ssm(ssm, env.reward, env.horizon, env.action_low, env.action_high)
-    state = ppo.ppo_init(jax.random.key(2), config.ppo, env.state_dim, env.action_dim)
+    learner = make_learner(env, config)
+    mdp = learner.mdp(learner.init(jax.random.key(1)))
+    state = ppo.ppo_init(jax.random.key(2), config.ppo, learner.policy_dim, env.action_dim)
     step = jax.jit(lambda k, s: ppo.ppo_train(k, s, mdp, config.ppo))
     key = jax.random.key(3)
     compile_s, compiled = compile_seconds(step, key, state)

@@ -19,8 +19,7 @@ import pytest
 import envs
 from embrl_jax.offline import collect_dataset, make_offline, pink_noise
 from envs.landmark_nav import LandmarkNav
-import experiments
-from experiments import ablation, table3
+from experiments import ablation, commit, table3
 
 HORIZON, TRAJECTORIES = 10, 6
 SHRUNK = ["--datasets", "1", "--runs", "2", "--trajectories", str(TRAJECTORIES), "--horizon", str(HORIZON),
@@ -134,7 +133,7 @@ def test_table3_script_writes_its_files_and_resumes(tmp_path, landmark):
     table3.main(SHRUNK + ["--methods", "tsr", "--out", out])
     assert _text(os.path.join(out, "runs.csv")) == before
     # Each row names the code that ran it; a resumed run lists its command once.
-    assert {r["commit"] for r in runs} == {experiments.commit() or "unknown"}
+    assert {r["commit"] for r in runs} == {commit() or "unknown"}
     with open(os.path.join(out, "setup.json")) as f:
         assert len(json.load(f)["commands"]) == 1
     with pytest.raises(SystemExit, match="another --out"):
