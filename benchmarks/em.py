@@ -97,8 +97,9 @@ def parts_table(repeats: int) -> None:
     ssm = models.dynamics_ssm(state.dynamics, env)
     selected = jnp.asarray(True)
 
-    def pf(k, o, a):
-        return bootstrap_particle_filter(k, ssm, o, a, config.num_particles, config.resampling, config.ess_threshold)
+    def pf(k, o, a):  # as the E-step runs it: keeping f(s_t^j, a_t) for the backward kernel
+        return bootstrap_particle_filter(k, ssm, o, a, config.num_particles, config.resampling, config.ess_threshold,
+                                         keep_transition_means=True)
 
     def per_trajectory(fn):
         return lambda key: jax.vmap(fn)(jax.random.split(key, data.actions.shape[0]), data.observations, data.actions)

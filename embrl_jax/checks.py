@@ -50,6 +50,13 @@ def positive_int(where: str, value) -> int:
     return int_at_least(where, value, 1)
 
 
+def boolean(where: str, value) -> bool:
+    """``value``; ``ValueError`` unless it is a Python or NumPy ``bool`` (a static switch, not a traced one)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{where} must be a bool, got {value!r}")
+    return bool(value)
+
+
 def choice(where: str, value, allowed) -> None:
     """``ValueError`` unless ``value`` is one of ``allowed``."""
     if value not in allowed:

@@ -52,11 +52,6 @@ for the network to fit the prior's states before its own take over (§V-F: "duri
 of training")."""
 
 
-def _bool(where: str, value) -> None:
-    if not isinstance(value, bool):
-        raise ValueError(f"{where} must be a bool, got {value!r}")
-
-
 def _number(value) -> float | None:
     """``value`` as a float, or None if it is no number or NaN."""
     return float(value) if checks.is_number(value) and not math.isnan(float(value)) else None
@@ -176,7 +171,7 @@ class EMConfig:
         ):
             checks.choice(f"EMConfig.{name}", getattr(self, name), allowed)
         for name in ("known_noise", "gate_updates", "gate_smoothing"):
-            _bool(f"EMConfig.{name}", getattr(self, name))
+            checks.boolean(f"EMConfig.{name}", getattr(self, name))
         for name in ("num_particles", "num_smoothed", "em_iterations", "m_steps"):
             checks.positive_int(f"EMConfig.{name}", getattr(self, name))
         for name in ("reward_steps", "prior_steps"):
@@ -255,7 +250,7 @@ class PPOConfig:
             _nonnegative(f"PPOConfig.{name}", getattr(self, name))
         checks.number_in("PPOConfig.init_log_std", self.init_log_std, -math.inf, math.inf, True, True)
         for name in ("anneal_lr", "normalize_observations", "normalize_advantages"):
-            _bool(f"PPOConfig.{name}", getattr(self, name))
+            checks.boolean(f"PPOConfig.{name}", getattr(self, name))
         _widths("PPOConfig.hidden_sizes", self.hidden_sizes)
         if self.batch_size % self.num_minibatches:
             raise ValueError(

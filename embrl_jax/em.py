@@ -328,6 +328,7 @@ def _particle_e_step(key, filter_ssm, model_ssm, observations, actions, config, 
         ess_threshold=config.ess_threshold,
         observation_log_prob=observation_log_prob,
         outlier_threshold=config.outlier_threshold,
+        keep_transition_means=config.particle_smoother == "backward",  # the smoother reuses f(s_t^j, a_t)
     )
     if config.outlier_threshold is not None:
         observations = scored_observations(observations, pf.gated)

@@ -145,6 +145,9 @@ class ParticleFilterResult(NamedTuple):
     resampled: jax.Array  # (T,) bool, whether the step t -> t+1 resampled
     gated: jax.Array  # (T+1,) bool, o_t gated as an outlier (all False without outlier_threshold)
     num_gated: jax.Array  # () int32, sum of gated
+    # (T, N, D) f(particles[t, j], actions[t]), the filter model's transition means; only with
+    # keep_transition_means (None otherwise). backward_simulation_smoother reuses them.
+    transition_means: jax.Array | None = None
 
 
 # ---------------------------------------------------------------------------
@@ -275,11 +278,17 @@ def _reweight(prior_log_weights, log_likelihoods) -> tuple[jax.Array, jax.Array]
     return normalized, increment.astype(normalized.dtype)
 
 
-def _propagate(key, ssm: GaussianSSM, particles, action) -> jax.Array:
-    """``s' = f(s, a) + Q^{1/2} eps`` for every particle."""
+def _propagate(key, ssm: GaussianSSM, particles, ancestors, action) -> tuple[jax.Array, jax.Array]:
+    """``s'^i = f(s^{a^i}, a) + Q^{1/2} eps^i``; returns ``(s' (N, D), f(s^j, a) (N, D))``.
+
+    ``f`` is evaluated once per particle before the ancestors are gathered
+    (the same ``N`` evaluations as after), so the backward kernel can reuse
+    the means instead of evaluating ``f`` on every particle again.
+    """
     chol_q = linalg.cholesky(ssm.transition_cov)
+    means = jax.vmap(ssm.transition_fn, in_axes=(0, None))(particles, action)
     noise = jax.random.normal(key, particles.shape, particles.dtype)
-    return jax.vmap(ssm.transition_fn, in_axes=(0, None))(particles, action) + linalg.mm(noise, chol_q.T)
+    return means[ancestors] + linalg.mm(noise, chol_q.T), means
 
 
 def _select_ancestors(key, log_weights, scheme: str, ess_threshold: float):
@@ -304,6 +313,7 @@ class _StepOut(NamedTuple):
     ess: jax.Array  # ()
     resampled: jax.Array  # ()
     gated: jax.Array  # ()
+    transition_means: jax.Array | None = None  # (N, D) f(s_t^j, a_t) of the particles before the step
 
 
 def _pf_initial(
@@ -344,7 +354,7 @@ def _pf_step(
     ancestors, prior_log_weights, resampled = _select_ancestors(
         key_resample, belief.log_weights, scheme, ess_threshold
     )
-    particles = _propagate(key_propagate, ssm, belief.particles[ancestors], action)
+    particles, means = _propagate(key_propagate, ssm, belief.particles, ancestors, action)
     observation, gated = _gate(ssm, particles, prior_log_weights, observation, outlier_threshold)
     log_lik = _observation_log_likelihoods(ssm, particles, observation, observation_log_prob)
     log_weights, increment = _reweight(prior_log_weights, log_lik)
@@ -355,6 +365,7 @@ def _pf_step(
         resampling_lib.effective_sample_size(log_weights),
         resampled,
         gated,
+        means,
     )
 
 
@@ -377,6 +388,7 @@ def bootstrap_particle_filter(
     ess_threshold: float = 1.0,
     observation_log_prob: ObservationLogProb | None = None,
     outlier_threshold: float | None = None,
+    keep_transition_means: bool = False,
 ) -> ParticleFilterResult:
     """Runs a bootstrap particle filter over a trajectory (one ``lax.scan``).
 
@@ -402,12 +414,18 @@ def bootstrap_particle_filter(
         predicted observation mean, under their predicted covariance plus
         ``R``, exceeds it is treated as missing (module docstring). Not
         supported with ``observation_log_prob``.
+      keep_transition_means: static; with True the result carries
+        ``transition_means (T, N, D)``, the ``f(s_t^j, a_t)`` the filter
+        computed for every particle (about the memory of ``particles``), so
+        that ``backward_simulation_smoother`` need not evaluate ``f`` on the
+        particles again. False leaves the field ``None``.
 
     Returns:
       ``ParticleFilterResult`` with ``particles (T+1, N, D)``, normalized
       ``log_weights (T+1, N)``, ``ancestors (T, N)``, ``log_likelihood ()``,
       ``log_likelihood_increments (T+1,)``, ``ess (T+1,)``,
-      ``resampled (T,)``, ``gated (T+1,)`` and ``num_gated ()``.
+      ``resampled (T,)``, ``gated (T+1,)``, ``num_gated ()`` and
+      ``transition_means``.
 
     Raises:
       ValueError: naming the argument, on inconsistent shapes, an invalid
@@ -428,6 +446,7 @@ def bootstrap_particle_filter(
     num_particles = _check_positive_int("num_particles", num_particles)
     ess_threshold = _check_filter_options(resampling, ess_threshold, observation_log_prob)
     outlier_threshold = _check_outlier_threshold(outlier_threshold, observation_log_prob)
+    keep_transition_means = checks.boolean("keep_transition_means", keep_transition_means)
     custom = observation_log_prob is not None
     check_trajectory(ssm, observations, actions, check_observation=not custom,
                      allow_infinite=outlier_threshold is not None)
@@ -462,6 +481,7 @@ def bootstrap_particle_filter(
         resampled=outs.resampled,
         gated=gated,
         num_gated=jnp.sum(gated, dtype=jnp.int32),
+        transition_means=outs.transition_means if keep_transition_means else None,
     )
 
 
@@ -628,6 +648,12 @@ def _check_filter_result(filter_result, actions=None) -> tuple[int, int, int]:
             "filter_result must have particles (T+1, N, D), log_weights (T+1, N) and ancestors (T, N), got "
             f"particles {p_shape}, log_weights {w_shape}, ancestors {a_shape}"
         )
+    means = getattr(filter_result, "transition_means", None)
+    if means is not None and tuple(np.shape(means)) != (p_shape[0] - 1,) + p_shape[1:]:
+        raise ValueError(
+            f"filter_result.transition_means must have shape (T, N, D) = {(p_shape[0] - 1,) + p_shape[1:]} to match "
+            f"its particles {p_shape}, got {tuple(np.shape(means))}"
+        )
     if actions is not None:
         act_shape = tuple(np.shape(actions))
         if len(act_shape) != 2 or act_shape[0] != p_shape[0] - 1:
@@ -655,6 +681,47 @@ def _whiten(chol, x) -> jax.Array:
     return linalg.solve_lower(chol, x.T).T
 
 
+def _log_kernel(chol_q, next_states, pred) -> jax.Array:
+    """``log N(s_{t+1}^m; pred^j, Q)`` up to a constant per row, ``(M, N)``, for ``pred = f(s_t^j, a_t) (N, D)``."""
+    pred = _whiten(chol_q, pred)
+    target = _whiten(chol_q, next_states)
+    # -|x - y|^2 / 2 = x.y - |y|^2 / 2 - |x|^2 / 2; the last term is constant in a row,
+    # where only differences matter, so the kernel is one matrix product. Centering on
+    # the cloud keeps its rounding relative to the cloud's spread, not the states' size.
+    finite = jnp.all(jnp.isfinite(pred), axis=-1, keepdims=True)
+    count = jnp.maximum(jnp.sum(finite), 1)
+    center = jnp.sum(jnp.where(finite, pred, 0.0), axis=0, keepdims=True) / count
+    pred, target = pred - center, target - center
+    return target @ pred.T - 0.5 * jnp.sum(pred**2, axis=-1)[None, :]
+
+
+def _diag_log_kernel(chol_q, next_states, pred) -> jax.Array:
+    """``log N(s_{t+1}^m; pred^m, Q)`` up to a constant, ``(M,)``, for ``pred^m = f(parent^m, a_t)``."""
+    diff = _whiten(chol_q, next_states - pred)
+    return resampling_lib.sanitize_log_weights(-0.5 * jnp.sum(diff**2, axis=-1))
+
+
+def _mcmc_parents(key, chol_q, next_states, idx, log_weights_t, means: Callable, num_steps: int) -> jax.Array:
+    """Independent Metropolis-Hastings moves of the parents ``idx (M,)`` with proposals ``j' ~ w_t``.
+
+    ``means(idx)`` gives ``f(s_t^idx, a_t)``; each move leaves the exact backward kernel invariant.
+    """
+    num_samples = next_states.shape[0]
+    current = _diag_log_kernel(chol_q, next_states, means(idx))
+    cdf = resampling_lib.normalized_cdf(log_weights_t)
+    for key_mh in jax.random.split(key, num_steps):
+        key_prop, key_accept = jax.random.split(key_mh)
+        proposal = resampling_lib.inverse_cdf(cdf, jax.random.uniform(key_prop, (num_samples,), next_states.dtype))
+        proposed = _diag_log_kernel(chol_q, next_states, means(proposal))
+        log_u = jnp.log(jax.random.uniform(key_accept, (num_samples,), next_states.dtype))
+        accept = log_u < resampling_lib.sanitize_log_weights(proposed - current)
+        # A current parent with NaN/-inf density is always left.
+        accept = accept | ~jnp.isfinite(current)
+        idx = jnp.where(accept, proposal, idx)
+        current = jnp.where(accept, proposed, current)
+    return idx
+
+
 class _BackwardCarry(NamedTuple):
     states: jax.Array  # (M, D) smoothed s_{t+1}
     indices: jax.Array  # (M,) their indices among particles[t+1]
@@ -678,8 +745,12 @@ def backward_simulation_smoother(
 
     ``method="exact"`` evaluates that kernel over all ``N`` particles:
     ``O(N M)`` per step, with ``f`` evaluated once per particle and shared by
-    the ``M`` samples. ``method="mcmc"`` is a cheaper approximation for large
-    ``N``: it starts ``j`` at the ancestor of the sample's particle at
+    the ``M`` samples. A ``filter_result`` from
+    ``bootstrap_particle_filter(..., keep_transition_means=True)`` carries
+    the ``f(s_t^j, a_t)`` the filter computed, and both methods use them
+    instead of evaluating ``f`` again; they are the filter's model's, so
+    smooth with the model the filter ran on. ``method="mcmc"`` is a cheaper
+    approximation for large ``N``: it starts ``j`` at the ancestor of the sample's particle at
     ``t+1`` and takes ``num_mcmc_steps`` independent Metropolis-Hastings steps
     with proposal ``j' ~ w_t``, accepted with probability ``min(1, N(s_{t+1};
     f(s_t^{j'}), Q) / N(s_{t+1}; f(s_t^j), Q))`` (Bunch & Godsill 2013; Dau &
@@ -691,7 +762,8 @@ def backward_simulation_smoother(
     Args:
       key: PRNG key.
       ssm: the model (its transition function and covariance).
-      filter_result: output of ``bootstrap_particle_filter``.
+      filter_result: output of ``bootstrap_particle_filter``; its
+        ``transition_means``, when not None, replace ``ssm.transition_fn``.
       actions: ``(T, A)``, the filter's actions.
       num_samples: ``M`` (static).
       method: ``"exact"`` or ``"mcmc"``.
@@ -719,56 +791,34 @@ def backward_simulation_smoother(
     actions = jnp.asarray(actions)
     chol_q = linalg.cholesky(jnp.asarray(ssm.transition_cov, particles.dtype))
     transition = jax.vmap(ssm.transition_fn, in_axes=(0, None))
-
-    def _log_kernel(next_states, parents, action):
-        """``log N(s_{t+1}^m; f(s_t^j, a_t), Q)`` up to a constant per row, ``(M, J)``, for parents ``(J, D)``."""
-        pred = _whiten(chol_q, transition(parents, action))
-        target = _whiten(chol_q, next_states)
-        # -|x - y|^2 / 2 = x.y - |y|^2 / 2 - |x|^2 / 2; the last term is constant in a row,
-        # where only differences matter, so the kernel is one matrix product. Centering on
-        # the cloud keeps its rounding relative to the cloud's spread, not the states' size.
-        finite = jnp.all(jnp.isfinite(pred), axis=-1, keepdims=True)
-        count = jnp.maximum(jnp.sum(finite), 1)
-        center = jnp.sum(jnp.where(finite, pred, 0.0), axis=0, keepdims=True) / count
-        pred, target = pred - center, target - center
-        return target @ pred.T - 0.5 * jnp.sum(pred**2, axis=-1)[None, :]
-
-    def _diag_log_kernel(next_states, parents, action):
-        """``log N(s_{t+1}^m; f(parent^m, a_t), Q)`` up to a constant, ``(M,)``."""
-        diff = _whiten(chol_q, next_states - transition(parents, action))
-        return resampling_lib.sanitize_log_weights(-0.5 * jnp.sum(diff**2, axis=-1))
-
+    stored = filter_result.transition_means
+    if stored is not None:
+        stored = jnp.asarray(stored, particles.dtype)
     key_final, key_steps = jax.random.split(key)
     final_idx = resampling_lib.multinomial(key_final, log_weights[-1], num_samples)
     final = _BackwardCarry(particles[-1][final_idx], final_idx)
 
     def _step(carry: _BackwardCarry, inputs):
         """Draws every sample's s_t given its s_{t+1} from the backward kernel."""
-        key_t, particles_t, log_weights_t, ancestors_t, action = inputs
+        key_t, particles_t, log_weights_t, ancestors_t, action, means_t = inputs
+
+        def means(idx=None):
+            """``f(s_t^j, a_t)`` of the particles ``idx`` (all when None): the filter's, or evaluated here."""
+            if means_t is not None:
+                return means_t if idx is None else means_t[idx]
+            return transition(particles_t if idx is None else particles_t[idx], action)
+
         if method == "exact":
-            logits = log_weights_t[None, :] + _log_kernel(carry.states, particles_t, action)
+            logits = log_weights_t[None, :] + _log_kernel(chol_q, carry.states, means())
             idx = _sample_rows(key_t, logits, log_weights_t)
         else:
-            idx = ancestors_t[carry.indices]
-            current = _diag_log_kernel(carry.states, particles_t[idx], action)
-            cdf = resampling_lib.normalized_cdf(log_weights_t)
-            for key_mh in jax.random.split(key_t, num_mcmc_steps):
-                key_prop, key_accept = jax.random.split(key_mh)
-                proposal = resampling_lib.inverse_cdf(
-                    cdf, jax.random.uniform(key_prop, (num_samples,), particles.dtype)
-                )
-                proposed = _diag_log_kernel(carry.states, particles_t[proposal], action)
-                log_u = jnp.log(jax.random.uniform(key_accept, (num_samples,), particles.dtype))
-                accept = log_u < resampling_lib.sanitize_log_weights(proposed - current)
-                # A current parent with NaN/-inf density is always left.
-                accept = accept | ~jnp.isfinite(current)
-                idx = jnp.where(accept, proposal, idx)
-                current = jnp.where(accept, proposed, current)
+            idx = _mcmc_parents(key_t, chol_q, carry.states, ancestors_t[carry.indices], log_weights_t, means,
+                                num_mcmc_steps)
         states = particles_t[idx]
         return _BackwardCarry(states, idx), states
 
     step_keys = jax.random.split(key_steps, actions.shape[0])
-    inputs = (step_keys, particles[:-1], log_weights[:-1], ancestors, actions)
+    inputs = (step_keys, particles[:-1], log_weights[:-1], ancestors, actions, stored)
     _, states = jax.lax.scan(_step, final, inputs, reverse=True)
     trajectories = jnp.concatenate([states, final.states[None]], axis=0)  # (T+1, M, D)
     return jnp.swapaxes(trajectories, 0, 1)

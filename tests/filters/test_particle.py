@@ -88,8 +88,11 @@ def _run(keys, num_particles, num_samples=None, resampling="systematic", ess_thr
 
     def one(key):
         key_filter, key_smooth, key_mcmc, key_trace = jax.random.split(key, 4)
+        # The smoothers use the filter's stored f(s_t^j, a_t), as the E-step runs them
+        # (test_stored_transition_means_change_nothing checks them against evaluating f).
         result = bootstrap_particle_filter(
-            key_filter, ssm, observations, actions, num_particles, resampling, ess_threshold
+            key_filter, ssm, observations, actions, num_particles, resampling, ess_threshold,
+            keep_transition_means=num_samples is not None,
         )
         mean, cov = particle_moments(result.particles, result.log_weights)
         if num_samples is None:
@@ -390,8 +393,10 @@ def test_custom_observations_of_any_shape():
 # Degenerate weights
 
 
-@functools.partial(jax.jit, static_argnames=("num_particles", "log_prob", "ess_threshold", "transition", "num_samples"))
-def _scalar_run(observations, num_particles=100, log_prob=None, ess_threshold=1.0, transition=None, num_samples=None):
+@functools.partial(jax.jit, static_argnames=("num_particles", "log_prob", "ess_threshold", "transition", "num_samples",
+                                                 "keep_transition_means"))
+def _scalar_run(observations, num_particles=100, log_prob=None, ess_threshold=1.0, transition=None, num_samples=None,
+                keep_transition_means=False):
     """A 1-D filter run (and, with ``num_samples``, exact and mcmc smoothing and tracing)."""
     ssm = _scalar_ssm()
     if transition is not None:
@@ -400,7 +405,8 @@ def _scalar_run(observations, num_particles=100, log_prob=None, ess_threshold=1.
     act = jnp.zeros((obs.shape[0] - 1, 1))
     key_filter, key_smooth, key_trace = jax.random.split(jax.random.PRNGKey(0), 3)
     result = bootstrap_particle_filter(
-        key_filter, ssm, obs, act, num_particles, ess_threshold=ess_threshold, observation_log_prob=log_prob
+        key_filter, ssm, obs, act, num_particles, ess_threshold=ess_threshold, observation_log_prob=log_prob,
+        keep_transition_means=keep_transition_means,
     )
     if num_samples is None:
         return result
@@ -414,7 +420,7 @@ def _scalar_run(observations, num_particles=100, log_prob=None, ess_threshold=1.
 
 def _assert_no_nan(result: ParticleFilterResult, skip=()):
     for name, value in result._asdict().items():
-        if name not in skip:
+        if name not in skip and value is not None:  # transition_means is None unless kept
             assert not np.any(np.isnan(np.asarray(value, np.float64))), f"NaN in {name}"
     np.testing.assert_allclose(jax.nn.logsumexp(result.log_weights, axis=-1), 0.0, atol=1e-5)
 
@@ -504,6 +510,22 @@ def test_nan_transition_is_excluded_from_filter_and_smoother():
         assert np.all(np.isfinite(paths))
 
 
+def test_stored_transition_means_change_nothing():
+    """The filter's stored f(s_t^j, a_t) are f at its particles, and the smoothers draw the same paths with them."""
+    obs = np.linspace(-0.5, 0.5, 6)
+    plain = _scalar_run(obs, num_particles=200, transition=_nan_above_one, num_samples=20)
+    kept = _scalar_run(obs, num_particles=200, transition=_nan_above_one, num_samples=20, keep_transition_means=True)
+    assert plain[0].transition_means is None
+    result = kept[0]
+    expected = jax.vmap(jax.vmap(_nan_above_one, in_axes=(0, None)))(result.particles[:-1], jnp.zeros((5, 1)))
+    np.testing.assert_allclose(result.transition_means, expected, rtol=1e-6)  # NaN where f is NaN
+    assert np.any(np.isnan(np.asarray(result.transition_means))), "the test must store NaN means"
+    # Same keys, so the same draws; the two programs may round the prior draw differently by an ulp.
+    for name, a, b in zip(("filter particles", "exact", "mcmc", "traced"), (plain[0].particles,) + plain[1:],
+                          (result.particles,) + kept[1:]):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6, err_msg=name)
+
+
 def test_single_particle():
     obs = np.array([0.3, -0.2, 0.5, 0.1])
     result, exact, mcmc, traced = _scalar_run(obs, num_particles=1, num_samples=4)
@@ -550,6 +572,7 @@ def test_trace_ancestors_follows_the_genealogy():
         ({"actions": np.full((T, 1), np.nan)}, r"actions must be finite"),
         ({"observation_log_prob": 3}, "observation_log_prob"),
         ({"observation_log_prob": lambda s, o: s}, "observation_log_prob"),
+        ({"keep_transition_means": 1}, "keep_transition_means must be a bool"),
     ],
 )
 def test_filter_bad_arguments_raise_naming_them(kwargs, match):
@@ -574,12 +597,15 @@ def test_smoother_and_online_bad_arguments_raise_naming_them():
     act = jnp.zeros((T, 1))
     belief = ParticleBelief(jnp.zeros((8, 2)), jnp.zeros(8))
     short = result._replace(ancestors=jax.ShapeDtypeStruct((T - 1, 8), jnp.int32))
+    wrong_means = result._replace(transition_means=jax.ShapeDtypeStruct((T, 8, 3), jnp.float32))
     zero_action, nan_action, inf_reading = jnp.zeros(1), jnp.full(1, jnp.nan), jnp.array([jnp.inf, 0.0])
     wrong_belief = belief._replace(log_weights=jnp.zeros(3))
     cases = [
         ("num_samples", result, lambda r: backward_simulation_smoother(key, ssm, r, act, 0)),
         ("actions", result, lambda r: backward_simulation_smoother(key, ssm, r, jnp.zeros((T - 1, 1)), 4)),
         ("method", result, lambda r: backward_simulation_smoother(key, ssm, r, act, 4, method="fast")),
+        (r"transition_means must have shape \(T, N, D\)", wrong_means,
+         lambda r: backward_simulation_smoother(key, ssm, r, act, 4)),
         ("filter_result", short, lambda r: trace_ancestors(key, r, 4)),
         ("num_samples", result, lambda r: trace_ancestors(key, r, -1)),
         ("belief", None, lambda _: pf_step(key, ssm, wrong_belief, jnp.zeros(1), jnp.zeros(2))),
