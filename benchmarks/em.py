@@ -18,7 +18,10 @@ steps are timed interleaved, so the ratios hold on a loaded machine.
 ``--only parts`` splits the training loop's P-EMBRL step (``TRAIN_EM``: N =
 256, M = 32, M-steps on 8 of the 32; B = 16, T = 100) into its E-step (the
 bootstrap filter, then the backward-simulation smoother, then both
-candidates' ELBOs), timed interleaved with the whole step; the M-steps' share
+candidates' ELBOs), timed interleaved with the whole step, and the filter and
+smoother once more with the smoother evaluating the dynamics network on every
+particle again instead of reusing the filter's ``f(s_t^j, a_t)`` (what the
+E-step did before ``keep_transition_means``); the M-steps' share
 is the step less ``em_iterations`` E-steps (the E-steps of later iterations
 run on other models, at about the same cost).
 """
@@ -97,9 +100,9 @@ def parts_table(repeats: int) -> None:
     ssm = models.dynamics_ssm(state.dynamics, env)
     selected = jnp.asarray(True)
 
-    def pf(k, o, a):  # as the E-step runs it: keeping f(s_t^j, a_t) for the backward kernel
+    def pf(k, o, a, keep=True):  # as the E-step runs it: keeping f(s_t^j, a_t) for the backward kernel
         return bootstrap_particle_filter(k, ssm, o, a, config.num_particles, config.resampling, config.ess_threshold,
-                                         keep_transition_means=True)
+                                         keep_transition_means=keep)
 
     def per_trajectory(fn):
         return lambda key: jax.vmap(fn)(jax.random.split(key, data.actions.shape[0]), data.observations, data.actions)
@@ -110,6 +113,9 @@ def parts_table(repeats: int) -> None:
         "E-step part: the bootstrap filter": per_trajectory(lambda k, o, a: pf(k, o, a).log_likelihood),
         "E-step part: filter + backward simulation": per_trajectory(
             lambda k, o, a: backward_simulation_smoother(k, ssm, pf(k, o, a), a, config.num_smoothed)
+        ),
+        "the same, the smoother evaluating f again": per_trajectory(
+            lambda k, o, a: backward_simulation_smoother(k, ssm, pf(k, o, a, keep=False), a, config.num_smoothed)
         ),
     }
     key, fns, compile_times = jax.random.key(2), {}, {}

@@ -6,7 +6,9 @@
 Each worker (pytest-xdist's, or the one process) appends, per test, its wall
 seconds, XLA's backend compile seconds (split at 1 s: the few large programs
 against the many small ones), the seconds spent tracing to a jaxpr and
-lowering to MLIR, and how many compilations the persistent cache served.
+lowering to MLIR, and how many compilations the persistent cache served;
+each large program's function name and seconds go to ``<worker>.programs``,
+so the summary can list the programs that several tests compile again.
 The numbers come from ``jax.monitoring``'s duration and event listeners, so
 nothing in the tests changes. ``EMBRL_SUITE_PROFILE`` names another folder.
 Subprocesses (the command's end-to-end tests) count as wall time only.
@@ -25,6 +27,7 @@ _LARGE = 1.0  # seconds: a compilation at least this long counts as a large prog
 
 _current = ["<collection>"]
 _totals: dict = collections.defaultdict(lambda: collections.defaultdict(float))
+_programs: list = []  # (test, function name, seconds) of each large compilation
 
 
 def _on_duration(event: str, duration: float, **kwargs) -> None:
@@ -34,6 +37,8 @@ def _on_duration(event: str, duration: float, **kwargs) -> None:
         size = "large" if duration >= _LARGE else "small"
         record[f"compile_{size}"] += duration
         record[f"count_{size}"] += 1
+        if size == "large":
+            _programs.append((_current[0], kwargs.get("fun_name", "?"), duration))
     elif name in ("jaxpr_trace_duration", "jaxpr_to_mlir_module_duration"):
         record["trace_lower"] += duration
 
@@ -68,6 +73,9 @@ def pytest_sessionfinish(session) -> None:
         for test, record in _totals.items():
             for key, value in record.items():
                 f.write(f"{test}\t{key}\t{value:.3f}\n")
+    with open(os.path.join(folder, f"{worker}.programs"), "w") as f:
+        for test, name, seconds in _programs:
+            f.write(f"{test}\t{name}\t{seconds:.3f}\n")
 
 
 COLUMNS = ("wall", "compile_large", "count_large", "compile_small", "count_small", "trace_lower", "cache_hits")
@@ -106,6 +114,27 @@ def main(argv: list[str] | None = None) -> None:
             f"| {name} | {t['wall']:.1f} | {t['compile_large']:.1f}, {t['count_large']:.0f} | "
             f"{t['compile_small']:.1f}, {t['count_small']:.0f} | {t['trace_lower']:.1f} |"
         )
+    programs = read_programs(folder)
+    if programs:
+        print("\n| large program (function name) | compilations | seconds | test files |")
+        print("|---|---|---|---|")
+        for name, (count, seconds, files) in sorted(programs.items(), key=lambda kv: -kv[1][1])[:25]:
+            print(f"| {name} | {count} | {seconds:.1f} | {', '.join(sorted(files))} |")
+
+
+def read_programs(folder: str) -> dict[str, tuple[int, float, set]]:
+    """Function name -> (large compilations, their seconds, the test files that compiled it)."""
+    count: dict = collections.Counter()
+    seconds: dict = collections.defaultdict(float)
+    files: dict = collections.defaultdict(set)
+    for path in glob.glob(os.path.join(folder, "*.programs")):
+        with open(path) as f:
+            for line in f:
+                test, name, value = line.rstrip("\n").split("\t")
+                count[name] += 1
+                seconds[name] += float(value)
+                files[name].add(test.split("::")[0])
+    return {name: (count[name], seconds[name], files[name]) for name in count}
 
 
 if __name__ == "__main__":

@@ -80,8 +80,11 @@ on clean data before relying on the gate with few particles.
 
 Smoothing: ``backward_simulation_smoother`` draws ``s_T ~ w_T`` and then, for
 ``t = T-1..0``, ``s_t = s_t^j`` with ``j ~ w_t^j N(s_{t+1}; f(s_t^j, a_t), Q)``
-(the exact backward kernel, ``O(N M)`` per step); ``trace_ancestors`` follows
-the genealogy of ``M`` terminal particles drawn by weight.
+(the exact backward kernel, ``O(N M)`` per step); the ``f(s_t^j, a_t)`` it
+needs are the filter's own propagation means, which the filter returns with
+``keep_transition_means=True`` so that the smoother does not evaluate ``f``
+on every particle a second time. ``trace_ancestors`` follows the genealogy of
+``M`` terminal particles drawn by weight.
 
 Batching: particles are vectorized inside; batch trajectories with
 ``jax.vmap`` (keys, observations and actions along a leading ``B`` axis).
