@@ -51,10 +51,10 @@ def positive_int(where: str, value) -> int:
 
 
 def boolean(where: str, value) -> bool:
-    """``value``; ``ValueError`` unless it is a Python or NumPy ``bool`` (a static switch, not a traced one)."""
-    if not isinstance(value, (bool, np.bool_)):
+    """``value``; ``ValueError`` unless it is a Python ``bool`` (a static switch: not a NumPy or traced one)."""
+    if not isinstance(value, bool):
         raise ValueError(f"{where} must be a bool, got {value!r}")
-    return bool(value)
+    return value
 
 
 def choice(where: str, value, allowed) -> None:

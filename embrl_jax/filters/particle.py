@@ -135,7 +135,8 @@ class ParticleBelief(NamedTuple):
 class ParticleFilterResult(NamedTuple):
     """Output of ``bootstrap_particle_filter``.
 
-    The first four fields are the public contract; the others are
+    The first four fields are the public contract; ``transition_means`` is
+    an optional input of ``backward_simulation_smoother``; the others are
     diagnostics.
     """
 
@@ -148,8 +149,10 @@ class ParticleFilterResult(NamedTuple):
     resampled: jax.Array  # (T,) bool, whether the step t -> t+1 resampled
     gated: jax.Array  # (T+1,) bool, o_t gated as an outlier (all False without outlier_threshold)
     num_gated: jax.Array  # () int32, sum of gated
-    # (T, N, D) f(particles[t, j], actions[t]), the filter model's transition means; only with
-    # keep_transition_means (None otherwise). backward_simulation_smoother reuses them.
+    # (T, N, D) f(particles[t, j], actions[t]), the filter model's transition means (NaN or inf where f
+    # is, e.g. at particles of weight zero); only with keep_transition_means (None otherwise).
+    # backward_simulation_smoother uses them in place of f: a result whose particles are replaced
+    # must drop them (``_replace(transition_means=None)``).
     transition_means: jax.Array | None = None
 
 
@@ -428,7 +431,7 @@ def bootstrap_particle_filter(
       ``log_weights (T+1, N)``, ``ancestors (T, N)``, ``log_likelihood ()``,
       ``log_likelihood_increments (T+1,)``, ``ess (T+1,)``,
       ``resampled (T,)``, ``gated (T+1,)``, ``num_gated ()`` and
-      ``transition_means``.
+      ``transition_means (T, N, D)`` (None unless kept).
 
     Raises:
       ValueError: naming the argument, on inconsistent shapes, an invalid
@@ -469,7 +472,7 @@ def bootstrap_particle_filter(
         """Advances the weighted particles from t to t+1."""
         key_t, action, observation = inputs
         out = _pf_step(key_t, ssm, belief, action, observation, *options)
-        return out.belief, out
+        return out.belief, out if keep_transition_means else out._replace(transition_means=None)
 
     _, outs = jax.lax.scan(_step, first.belief, (step_keys, actions, observations[1:]))
     increments = jnp.concatenate([first.log_likelihood[None], outs.log_likelihood])
@@ -753,21 +756,24 @@ def backward_simulation_smoother(
     the ``f(s_t^j, a_t)`` the filter computed, and both methods use them
     instead of evaluating ``f`` again; they are the filter's model's, so
     smooth with the model the filter ran on. ``method="mcmc"`` is a cheaper
-    approximation for large ``N``: it starts ``j`` at the ancestor of the sample's particle at
-    ``t+1`` and takes ``num_mcmc_steps`` independent Metropolis-Hastings steps
-    with proposal ``j' ~ w_t``, accepted with probability ``min(1, N(s_{t+1};
-    f(s_t^{j'}), Q) / N(s_{t+1}; f(s_t^j), Q))`` (Bunch & Godsill 2013; Dau &
-    Chopin 2022). Each step leaves the exact kernel invariant, so more steps
-    approach it; cost ``O(M num_mcmc_steps + N)`` per step. If a sample's
-    transition density is zero (or NaN) for every particle, its kernel falls
-    back to the filter weights ``w_t``.
+    approximation for large ``N``: it starts ``j`` at the ancestor of the
+    sample's particle at ``t+1`` and takes ``num_mcmc_steps`` independent
+    Metropolis-Hastings steps with proposal ``j' ~ w_t``, accepted with
+    probability ``min(1, N(s_{t+1}; f(s_t^{j'}), Q) / N(s_{t+1}; f(s_t^j),
+    Q))`` (Bunch & Godsill 2013; Dau & Chopin 2022). Each step leaves the
+    exact kernel invariant, so more steps approach it; cost ``O(M
+    num_mcmc_steps + N)`` per step. If a sample's transition density is zero
+    (or NaN) for every particle, its kernel falls back to the filter weights
+    ``w_t``.
 
     Args:
       key: PRNG key.
-      ssm: the model (its transition function and covariance).
+      ssm: the model: its transition covariance, and its transition
+        function unless ``filter_result`` carries ``transition_means``.
       filter_result: output of ``bootstrap_particle_filter``; its
         ``transition_means``, when not None, replace ``ssm.transition_fn``.
-      actions: ``(T, A)``, the filter's actions.
+      actions: ``(T, A)``, the filter's actions (with stored means only
+        their shape is used).
       num_samples: ``M`` (static).
       method: ``"exact"`` or ``"mcmc"``.
       num_mcmc_steps: Metropolis-Hastings steps per time step for ``"mcmc"``.
@@ -794,7 +800,7 @@ def backward_simulation_smoother(
     actions = jnp.asarray(actions)
     chol_q = linalg.cholesky(jnp.asarray(ssm.transition_cov, particles.dtype))
     transition = jax.vmap(ssm.transition_fn, in_axes=(0, None))
-    stored = filter_result.transition_means
+    stored = getattr(filter_result, "transition_means", None)
     if stored is not None:
         stored = jnp.asarray(stored, particles.dtype)
     key_final, key_steps = jax.random.split(key)

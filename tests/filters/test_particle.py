@@ -88,7 +88,7 @@ def _run(keys, num_particles, num_samples=None, resampling="systematic", ess_thr
 
     def one(key):
         key_filter, key_smooth, key_mcmc, key_trace = jax.random.split(key, 4)
-        # The smoothers use the filter's stored f(s_t^j, a_t), as the E-step runs them
+        # The exact smoother uses the filter's stored f(s_t^j, a_t), as the E-step runs it
         # (test_stored_transition_means_change_nothing checks them against evaluating f).
         result = bootstrap_particle_filter(
             key_filter, ssm, observations, actions, num_particles, resampling, ess_threshold,
@@ -100,7 +100,9 @@ def _run(keys, num_particles, num_samples=None, resampling="systematic", ess_thr
             exact = mcmc = traced = jnp.zeros((2, T + 1, 2), dtype)
         else:
             exact = backward_simulation_smoother(key_smooth, ssm, result, actions, num_samples)
-            mcmc = backward_simulation_smoother(key_mcmc, ssm, result, actions, num_samples, method="mcmc")
+            # The mcmc kernel evaluates f itself, so both of the smoother's paths meet the RTS reference.
+            without_means = result._replace(transition_means=None)
+            mcmc = backward_simulation_smoother(key_mcmc, ssm, without_means, actions, num_samples, method="mcmc")
             traced = trace_ancestors(key_trace, result, num_samples)
         smooth_means, smooth_vars, smooth_cross = _sample_moments(exact)
         mcmc_means, mcmc_vars, _ = _sample_moments(mcmc)
@@ -393,10 +395,8 @@ def test_custom_observations_of_any_shape():
 # Degenerate weights
 
 
-@functools.partial(jax.jit, static_argnames=("num_particles", "log_prob", "ess_threshold", "transition", "num_samples",
-                                                 "keep_transition_means"))
-def _scalar_run(observations, num_particles=100, log_prob=None, ess_threshold=1.0, transition=None, num_samples=None,
-                keep_transition_means=False):
+@functools.partial(jax.jit, static_argnames=("num_particles", "log_prob", "ess_threshold", "transition", "num_samples"))
+def _scalar_run(observations, num_particles=100, log_prob=None, ess_threshold=1.0, transition=None, num_samples=None):
     """A 1-D filter run (and, with ``num_samples``, exact and mcmc smoothing and tracing)."""
     ssm = _scalar_ssm()
     if transition is not None:
@@ -405,8 +405,7 @@ def _scalar_run(observations, num_particles=100, log_prob=None, ess_threshold=1.
     act = jnp.zeros((obs.shape[0] - 1, 1))
     key_filter, key_smooth, key_trace = jax.random.split(jax.random.PRNGKey(0), 3)
     result = bootstrap_particle_filter(
-        key_filter, ssm, obs, act, num_particles, ess_threshold=ess_threshold, observation_log_prob=log_prob,
-        keep_transition_means=keep_transition_means,
+        key_filter, ssm, obs, act, num_particles, ess_threshold=ess_threshold, observation_log_prob=log_prob
     )
     if num_samples is None:
         return result
@@ -510,20 +509,42 @@ def test_nan_transition_is_excluded_from_filter_and_smoother():
         assert np.all(np.isfinite(paths))
 
 
-def test_stored_transition_means_change_nothing():
-    """The filter's stored f(s_t^j, a_t) are f at its particles, and the smoothers draw the same paths with them."""
-    obs = np.linspace(-0.5, 0.5, 6)
-    plain = _scalar_run(obs, num_particles=200, transition=_nan_above_one, num_samples=20)
-    kept = _scalar_run(obs, num_particles=200, transition=_nan_above_one, num_samples=20, keep_transition_means=True)
-    assert plain[0].transition_means is None
-    result = kept[0]
-    expected = jax.vmap(jax.vmap(_nan_above_one, in_axes=(0, None)))(result.particles[:-1], jnp.zeros((5, 1)))
-    np.testing.assert_allclose(result.transition_means, expected, rtol=1e-6)  # NaN where f is NaN
-    assert np.any(np.isnan(np.asarray(result.transition_means))), "the test must store NaN means"
-    # Same keys, so the same draws; the two programs may round the prior draw differently by an ulp.
-    for name, a, b in zip(("filter particles", "exact", "mcmc", "traced"), (plain[0].particles,) + plain[1:],
-                          (result.particles,) + kept[1:]):
-        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6, err_msg=name)
+@functools.partial(jax.jit, static_argnames=("ess_threshold",))
+def _stored_means_runs(ess_threshold):
+    """The filter without and with kept means (f NaN above 0.3), and each smoother on both and on shifted means."""
+    ssm = _scalar_ssm()._replace(transition_fn=_nan_above_one)
+    obs = jnp.linspace(-0.5, 0.5, 6)[:, None]
+    act = jnp.linspace(-0.2, 0.3, 5)[:, None]
+    key_filter, key_smooth = jax.random.split(jax.random.PRNGKey(0))
+
+    def run(keep):
+        return bootstrap_particle_filter(key_filter, ssm, obs, act, 200, ess_threshold=ess_threshold,
+                                         keep_transition_means=keep)
+
+    plain, kept = run(False), run(True)
+    shifted = kept._replace(transition_means=kept.transition_means + 0.5)
+    paths = {
+        method: [backward_simulation_smoother(key_smooth, ssm, run_, act, 20, method=method)
+                 for run_ in (plain, kept, shifted)]
+        for method in ("exact", "mcmc")
+    }
+    expected = jax.vmap(jax.vmap(_nan_above_one, in_axes=(0, None)))(kept.particles[:-1], act)
+    return plain, kept, expected, paths
+
+
+@pytest.mark.parametrize("ess_threshold", [0.5, 1.0])
+def test_stored_transition_means_change_nothing(ess_threshold):
+    """The kept means are f at the filter's particles, and both smoothers draw the same paths with them as without."""
+    plain, kept, expected, paths = _stored_means_runs(ess_threshold)
+    assert plain.transition_means is None
+    np.testing.assert_allclose(kept.transition_means, expected, rtol=1e-6)  # NaN where f is NaN
+    assert np.any(np.isnan(np.asarray(kept.transition_means))), "the test must store NaN means"
+    np.testing.assert_allclose(plain.particles, kept.particles, rtol=1e-6, atol=1e-6)
+    for method, (without, with_means, shifted) in paths.items():
+        assert np.all(np.isfinite(with_means)), method
+        np.testing.assert_allclose(without, with_means, rtol=1e-6, atol=1e-6, err_msg=method)
+        # The smoother uses the stored means: shifted ones change its draws.
+        assert not np.allclose(with_means, shifted), method
 
 
 def test_single_particle():
