@@ -24,6 +24,10 @@ particle again instead of reusing the filter's ``f(s_t^j, a_t)`` (what the
 E-step did before ``keep_transition_means``); the M-steps' share
 is the step less ``em_iterations`` E-steps (the E-steps of later iterations
 run on other models, at about the same cost).
+
+``--only landmark`` times the same step on ``landmark_nav`` (Table 3's task,
+whose observation density solves a data association per state), its
+E-step, and the density alone at the E-step filter's number of states.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from benchmarks.timing import compile_seconds, interleaved_medians, machine
 from embrl_jax import em, models
 from embrl_jax.config import TRAIN_EM
 from embrl_jax.filters.particle import backward_simulation_smoother, bootstrap_particle_filter
+from embrl_jax.offline import collect_dataset
 from embrl_jax.rollout import rollout
 
 
@@ -118,26 +123,65 @@ def parts_table(repeats: int) -> None:
             lambda k, o, a: backward_simulation_smoother(k, ssm, pf(k, o, a, keep=False), a, config.num_smoothed)
         ),
     }
-    key, fns, compile_times = jax.random.key(2), {}, {}
-    for name, fn in parts.items():
-        compile_times[name], compiled = compile_seconds(jax.jit(fn), key)
-        fns[name] = lambda c=compiled: c(key)
-    medians = interleaved_medians(fns, repeats)
-    print(f"| part (N = {config.num_particles}, M = {config.num_smoothed}) | compile (s) | run (s) |")
-    print("|---|---|---|")
-    for name, run in medians.items():
-        print(f"| {name} | {compile_times[name]:.1f} | {run:.3f} |")
+    medians = _parts_rows(parts, f"part (N = {config.num_particles}, M = {config.num_smoothed})", repeats)
     rest = medians["model-learning step"] - config.em_iterations * medians["one E-step (16 trajectories)"]
     print(f"| M-steps and the rest (step - {config.em_iterations} E-steps) | | {rest:.3f} |", flush=True)
     print()
 
 
+def landmark_table(repeats: int) -> None:
+    """The training loop's P-EMBRL step on ``landmark_nav`` (data association in the observation density), interleaved.
+
+    B = 16 pink-noise walks of T = 60 steps (Table 3's data,
+    ``embrl_jax.offline.collect_dataset``), ``TRAIN_EM``. Every evaluation of
+    the task's density solves one assignment (``envs.assignment``) per state.
+    """
+    env = envs.make("landmark_nav")
+    walks = collect_dataset(jax.random.key(0), env, 16, jnp.array([0.7, 0.0, 0.0]), 0.2)
+    data = em.Batch(walks.observations, walks.actions, walks.rewards)
+    config = TRAIN_EM
+    state = em.em_init(jax.random.key(1), env, config)
+    ssm = models.dynamics_ssm(state.dynamics, env)
+    density = env.observation_log_prob
+    # A filter's cloud stand-in: 256 states around each true state (5 cm, 3 degrees).
+    spread = jnp.array([0.05, 0.05, 0.05])
+    clouds = walks.states[:, :, None, :] + spread * jax.random.normal(jax.random.key(3), walks.states.shape[:2] + (256, 3))
+    parts = {
+        "model-learning step": lambda k: em.model_learning_step(k, state, data, env, config),
+        "one E-step (16 trajectories)": lambda k: jax.vmap(
+            lambda k_, o, a: em.e_step(k_, ssm, ssm, o, a, config, jnp.asarray(True), density)
+        )(jax.random.split(k, 16), data.observations, data.actions),
+        "the density at 256 states near each true one (16 x 61 x 256 assignments)": lambda k: jax.vmap(
+            jax.vmap(jax.vmap(density, in_axes=(0, None)))
+        )(clouds, data.observations),
+    }
+    _parts_rows(parts, f"landmark_nav part (N = {config.num_particles}, M = {config.num_smoothed})", repeats)
+    print()
+
+
+def _parts_rows(parts: dict, title: str, repeats: int) -> dict:
+    """Compiles each ``part(key)``, times them interleaved, prints the table's rows; returns the medians."""
+    key, fns, compile_times = jax.random.key(2), {}, {}
+    for name, fn in parts.items():
+        compile_times[name], compiled = compile_seconds(jax.jit(fn), key)
+        fns[name] = lambda c=compiled: c(key)
+    medians = interleaved_medians(fns, repeats)
+    print(f"| {title} | compile (s) | run (s) |")
+    print("|---|---|---|")
+    for name, run in medians.items():
+        print(f"| {name} | {compile_times[name]:.1f} | {run:.3f} |", flush=True)
+    return medians
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--only", choices=("ratio", "scaling", "parts"), default=None)
+    parser.add_argument("--only", choices=("ratio", "scaling", "parts", "landmark"), default=None)
     args = parser.parse_args()
     print(f"machine: {machine()}; B = 16 trajectories, median of {args.repeats} repeats\n")
+    if args.only == "landmark":
+        landmark_table(args.repeats)
+        return
     if args.only in (None, "parts"):
         parts_table(args.repeats)
     if args.only == "parts":

@@ -6,6 +6,7 @@ from embrl_jax.elbo import (
     gaussian_expected_log_joint,
     particle_entropy,
     particle_expected_log_joint,
+    particle_observation_terms,
     weighted_particle_entropy,
 )
 from embrl_jax.em import Batch, EMConfig, EMInfo, EMState, em_init, model_learning_step, regression_step
@@ -84,6 +85,7 @@ __all__ = [
     "models",
     "particle_entropy",
     "particle_expected_log_joint",
+    "particle_observation_terms",
     "pf_init",
     "pf_step",
     "ppo",

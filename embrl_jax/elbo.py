@@ -40,7 +40,14 @@ from jax.typing import ArrayLike
 from embrl_jax import linalg
 from embrl_jax.filters.kalman import linearize
 from embrl_jax.filters.particle import particle_moments
-from embrl_jax.ssm import GaussianSSM, log_joint, masked_observation_cov, missing_log_norm, observation_mask
+from embrl_jax.ssm import (
+    GaussianSSM,
+    log_joint,
+    log_observation_path,
+    masked_observation_cov,
+    missing_log_norm,
+    observation_mask,
+)
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -169,6 +176,48 @@ def _log_prior_path(ssm: GaussianSSM, states, actions) -> jax.Array:
     return init + jnp.sum(linalg.mvn_log_prob(states[1:], predicted, chol_q))
 
 
+def particle_observation_terms(
+    ssm: GaussianSSM,
+    trajectories: ArrayLike,
+    observations: ArrayLike,
+    observation_log_prob=None,
+) -> jax.Array:
+    """Each path's observation term ``sum_t log p(o_t | s^m_t)``; ``(M,)``.
+
+    The part of ``particle_expected_log_joint``'s per-path log joint that
+    does not depend on the dynamics: an M-step can compute it once per
+    posterior and pass it as ``observation_terms`` to every evaluation of
+    ``Q`` (what ``embrl_jax.em`` does; with a data-association density each
+    evaluation is one assignment per path and time step).
+
+    Args:
+      ssm: the model (only its observation model is used).
+      trajectories: ``(M, T+1, D)``.
+      observations: ``(T+1, O)``, NaN entries unobserved (marginalized); with
+        ``observation_log_prob`` any ``(T+1, ...)``.
+      observation_log_prob: optional ``(state (D,), observation) -> ()``
+        replacing the Gaussian observation density (a time step whose
+        observation is all NaN contributes 0).
+
+    Returns:
+      ``(M,)``.
+    """
+    trajectories = _check_trajectories(trajectories)
+    observations = jnp.asarray(observations)
+    if observation_log_prob is None:
+        observations = observations.astype(trajectories.dtype)
+        return jax.vmap(lambda states: log_observation_path(ssm, states, observations))(trajectories)
+
+    def _obs(state, observation):
+        value = jnp.asarray(observation_log_prob(state, observation), trajectories.dtype)
+        if jnp.issubdtype(observation.dtype, jnp.floating):
+            value = jnp.where(jnp.all(jnp.isnan(observation)), jnp.zeros_like(value), value)
+        return value
+
+    # The density travels by closure: it is not a vmap argument.
+    return jax.vmap(lambda states: jnp.sum(jax.vmap(_obs)(states, observations)))(trajectories)
+
+
 def particle_expected_log_joint(
     ssm: GaussianSSM,
     trajectories: ArrayLike,
@@ -176,6 +225,7 @@ def particle_expected_log_joint(
     actions: ArrayLike,
     log_weights: ArrayLike | None = None,
     observation_log_prob=None,
+    observation_terms: ArrayLike | None = None,
 ) -> jax.Array:
     """Monte Carlo ``Q``: ``sum_m w_m log p(s^m_{0:T}, o_{0:T} | a)`` (paper §VI-B).
 
@@ -195,29 +245,36 @@ def particle_expected_log_joint(
       observation_log_prob: optional ``(state (D,), observation) -> ()``
         replacing the Gaussian observation density (as in the particle
         filter; a time step whose observation is all NaN contributes 0).
+      observation_terms: optional ``(M,)`` precomputed
+        ``particle_observation_terms`` of these trajectories and observations,
+        used instead of evaluating the observation density again (then
+        ``observation_log_prob`` must be None).
 
     Returns:
       ``()``.
+
+    Raises:
+      ValueError: when ``observation_terms`` does not have shape ``(M,)`` or
+        comes with an ``observation_log_prob``.
     """
     trajectories = _check_trajectories(trajectories)
     actions = jnp.asarray(actions)
-    if observation_log_prob is None:
+    if observation_terms is not None:
+        if observation_log_prob is not None:
+            raise ValueError("pass observation_terms or observation_log_prob, not both")
+        observation_terms = jnp.asarray(observation_terms)
+        if observation_terms.shape != trajectories.shape[:1]:
+            raise ValueError(
+                f"observation_terms must have shape (M,) = ({trajectories.shape[0]},), got {observation_terms.shape}"
+            )
+    elif observation_log_prob is not None:
+        observation_terms = particle_observation_terms(ssm, trajectories, observations, observation_log_prob)
+    if observation_terms is None:  # the Gaussian observation model, evaluated with the rest
         observations = jnp.asarray(observations, trajectories.dtype)
         # The model travels by closure: its callables are not vmap arguments.
         values = jax.vmap(lambda states: log_joint(ssm, states, observations, actions))(trajectories)
     else:
-        observations = jnp.asarray(observations)
-
-        def _one(states):
-            def _obs(state, observation):
-                value = jnp.asarray(observation_log_prob(state, observation), states.dtype)
-                if jnp.issubdtype(observation.dtype, jnp.floating):
-                    value = jnp.where(jnp.all(jnp.isnan(observation)), jnp.zeros_like(value), value)
-                return value
-
-            return _log_prior_path(ssm, states, actions) + jnp.sum(jax.vmap(_obs)(states, observations))
-
-        values = jax.vmap(_one)(trajectories)
+        values = jax.vmap(lambda states: _log_prior_path(ssm, states, actions))(trajectories) + observation_terms
     if log_weights is None:
         return jnp.mean(values)
     log_weights = _check_sample_log_weights(log_weights, trajectories.shape[0])

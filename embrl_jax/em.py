@@ -59,6 +59,7 @@ from embrl_jax.elbo import (
     gaussian_expected_log_joint,
     particle_entropy,
     particle_expected_log_joint,
+    particle_observation_terms,
     weighted_particle_entropy,
 )
 from embrl_jax.filters.kalman import GaussianPosterior, extended_kalman_filter, rts_smoother
@@ -209,11 +210,23 @@ class ParticlePosterior(NamedTuple):
     trajectories: jax.Array  # (M, T+1, D)
 
 
-def expected_log_joint(ssm: GaussianSSM, posterior, observations, actions, observation_log_prob=None) -> jax.Array:
-    """``Q(phi; q)`` of one trajectory for either posterior type; ``()``."""
+def expected_log_joint(
+    ssm: GaussianSSM, posterior, observations, actions, observation_log_prob=None, observation_terms=None
+) -> jax.Array:
+    """``Q(phi; q)`` of one trajectory for either posterior type; ``()``.
+
+    ``observation_terms``: a particle posterior's precomputed
+    ``particle_observation_terms`` ``(M,)`` (then ``observation_log_prob`` is
+    not evaluated); None for a Gaussian posterior.
+    """
     if isinstance(posterior, ParticlePosterior):
         return particle_expected_log_joint(
-            ssm, posterior.trajectories, observations, actions, observation_log_prob=observation_log_prob
+            ssm,
+            posterior.trajectories,
+            observations,
+            actions,
+            observation_log_prob=None if observation_terms is not None else observation_log_prob,
+            observation_terms=observation_terms,
         )
     return gaussian_expected_log_joint(ssm, posterior, observations, actions)
 
@@ -228,17 +241,22 @@ class EStepOut(NamedTuple):
     elbo_filtered: jax.Array  # () ELBO of the filtered candidate
     elbo_smoothed: jax.Array  # () ELBO of the smoothed candidate (the filtered one's without a smoother)
     gated: jax.Array  # (T+1,) bool, observations the filter's outlier gate treated as missing (Q leaves them out)
+    # (M,) the selected particle paths' observation terms (``particle_observation_terms``), which the
+    # M-steps reuse: the observation model is known, so they do not change with the dynamics. None for
+    # Gaussian posteriors.
+    observation_terms: jax.Array | None = None
 
 
 def _select(use_smoothed, smoothed, filtered):
     return jax.tree.map(lambda s, f: jnp.where(use_smoothed, s, f), smoothed, filtered)
 
 
-def _gated_choice(select, smoothed, h_s, elbo_s, filtered, h_f, elbo_f, gated) -> EStepOut:
+def _gated_choice(select, smoothed, h_s, elbo_s, filtered, h_f, elbo_f, gated, terms_s=None, terms_f=None) -> EStepOut:
     """The candidate with the higher ELBO (the smoothed one on ties, or outright when not ``select``).
 
     Where only one candidate's ELBO is finite (a smoother that carried an
     overflow backwards), that one is used, whatever ``select`` says.
+    ``terms_s``, ``terms_f``: particle candidates' observation terms.
     """
     finite_s, finite_f = jnp.isfinite(elbo_s), jnp.isfinite(elbo_f)
     use_s = jnp.where(finite_s == finite_f, jnp.logical_or(~select, elbo_s >= elbo_f), finite_s)
@@ -250,6 +268,7 @@ def _gated_choice(select, smoothed, h_s, elbo_s, filtered, h_f, elbo_f, gated) -
         elbo_filtered=elbo_f,
         elbo_smoothed=elbo_s,
         gated=gated,
+        observation_terms=None if terms_s is None else jnp.where(use_s, terms_s, terms_f),
     )
 
 
@@ -337,13 +356,15 @@ def _particle_e_step(key, filter_ssm, model_ssm, observations, actions, config, 
         h_f = weighted_particle_entropy(pf.particles, pf.log_weights)
     else:
         h_f = particle_entropy(traced.trajectories, config.entropy_estimator)
-    elbo_f = expected_log_joint(model_ssm, traced, observations, actions, observation_log_prob) + h_f
+    terms_f = particle_observation_terms(model_ssm, traced.trajectories, observations, observation_log_prob)
+    elbo_f = expected_log_joint(model_ssm, traced, observations, actions, observation_terms=terms_f) + h_f
     if config.particle_smoother == "ancestors":
-        return EStepOut(traced, h_f, jnp.asarray(False), elbo_f, elbo_f, elbo_f, pf.gated)
+        return EStepOut(traced, h_f, jnp.asarray(False), elbo_f, elbo_f, elbo_f, pf.gated, terms_f)
     smooth = ParticlePosterior(backward_simulation_smoother(key_smooth, filter_ssm, pf, actions, config.num_smoothed))
     h_s = particle_entropy(smooth.trajectories, config.entropy_estimator)
-    elbo_s = expected_log_joint(model_ssm, smooth, observations, actions, observation_log_prob) + h_s
-    return _gated_choice(select, smooth, h_s, elbo_s, traced, h_f, elbo_f, pf.gated)
+    terms_s = particle_observation_terms(model_ssm, smooth.trajectories, observations, observation_log_prob)
+    elbo_s = expected_log_joint(model_ssm, smooth, observations, actions, observation_terms=terms_s) + h_s
+    return _gated_choice(select, smooth, h_s, elbo_s, traced, h_f, elbo_f, pf.gated, terms_s, terms_f)
 
 
 _E_STEPS = {"ekf": _gaussian_e_step, "pf": _particle_e_step}  # EMConfig.estimator -> E-step
@@ -553,6 +574,10 @@ class _Scored(NamedTuple):
     observations: jax.Array  # (B, T+1, ...) the batch's, with the rows the outlier gate rejected NaN (missing)
     actions: jax.Array  # (B, T, A)
     valid: jax.Array  # (B,) bool, the trajectory enters the batch means
+    # (B, M) the E-step's observation terms of the selected particle paths (zeros where left out): the
+    # M-steps add them to every Q instead of evaluating the observation density again (with a
+    # data-association density, one assignment per path and time step). None for Gaussian posteriors.
+    observation_terms: jax.Array | None = None
 
 
 def _masked_mean(values: jax.Array, valid: jax.Array) -> jax.Array:
@@ -573,15 +598,17 @@ def _scored(out: EStepOut, ctx: _Context) -> _Scored:
         return jnp.where(mask, x, jnp.asarray(fill, x.dtype)) if jnp.issubdtype(x.dtype, jnp.inexact) else x
 
     posterior = jax.tree.map(lambda x: keep(x, 0.0), out.posterior)
-    return _Scored(posterior, keep(observations, jnp.nan), keep(ctx.batch.actions, 0.0), valid)
+    terms = None if out.observation_terms is None else keep(out.observation_terms, 0.0)
+    return _Scored(posterior, keep(observations, jnp.nan), keep(ctx.batch.actions, 0.0), valid, terms)
 
 
 def _batch_q(dynamics: models.DynamicsParams, scored: _Scored, ctx: _Context) -> jax.Array:
     """Mean of ``Q(q, phi)`` (nats per trajectory) over the batch's valid trajectories, under the learned model."""
     ssm = models.dynamics_ssm(dynamics, ctx.env)
     obs_log_prob = getattr(ctx.env, "observation_log_prob", None)
-    one = functools.partial(expected_log_joint, ssm, observation_log_prob=obs_log_prob)
-    return _masked_mean(jax.vmap(one)(scored.posterior, scored.observations, scored.actions), scored.valid)
+    one = lambda posterior, o, a, terms: expected_log_joint(ssm, posterior, o, a, obs_log_prob, terms)
+    values = jax.vmap(one)(scored.posterior, scored.observations, scored.actions, scored.observation_terms)
+    return _masked_mean(values, scored.valid)
 
 
 def _m_loss(dynamics: models.DynamicsParams, scored: _Scored, ctx: _Context) -> jax.Array:
@@ -602,15 +629,26 @@ def subsample_posterior(key: jax.Array, posterior: ParticlePosterior, num: int) 
       ``Q`` is an unbiased estimate of the full posterior's.
     """
     trajectories = posterior.trajectories
-    keys = jax.random.split(key, trajectories.shape[0])
-    pick = lambda k, paths: paths[jax.random.permutation(k, paths.shape[0])[:num]]
-    return ParticlePosterior(jax.vmap(pick)(keys, trajectories))
+    picks = _subsample_indices(key, trajectories.shape[0], trajectories.shape[1], num)
+    return ParticlePosterior(jax.vmap(lambda paths, pick: paths[pick])(trajectories, picks))
+
+
+def _subsample_indices(key: jax.Array, num_trajectories: int, num_paths: int, num: int) -> jax.Array:
+    """``(B, K)`` indices of ``subsample_posterior``'s draw: K of M paths per trajectory, without replacement."""
+    keys = jax.random.split(key, num_trajectories)
+    return jax.vmap(lambda k: jax.random.permutation(k, num_paths)[:num])(keys)
 
 
 def _stochastic_m_loss(dynamics: models.DynamicsParams, scored: _Scored, ctx: _Context, key: jax.Array) -> jax.Array:
     """``_m_loss`` on ``EMConfig.m_step_samples`` smoothed trajectories per batch trajectory, drawn with ``key``."""
-    posterior = subsample_posterior(key, scored.posterior, ctx.config.m_step_samples)
-    return _m_loss(dynamics, scored._replace(posterior=posterior), ctx)
+    trajectories = scored.posterior.trajectories
+    picks = _subsample_indices(key, trajectories.shape[0], trajectories.shape[1], ctx.config.m_step_samples)
+    take = jax.vmap(lambda x, pick: x[pick])
+    subset = scored._replace(
+        posterior=ParticlePosterior(take(trajectories, picks)),
+        observation_terms=take(scored.observation_terms, picks),
+    )
+    return _m_loss(dynamics, subset, ctx)
 
 
 def _subsamples(config: EMConfig) -> bool:

@@ -272,6 +272,26 @@ def log_joint(ssm: GaussianSSM, states: ArrayLike, observations: ArrayLike, acti
     init = linalg.mvn_log_prob(states[0], ssm.init_mean, chol_0)
     predicted = jax.vmap(ssm.transition_fn)(states[:-1], actions)
     trans = jnp.sum(linalg.mvn_log_prob(states[1:], predicted, chol_q))
+    return init + trans + log_observation_path(ssm, states, observations)
+
+
+def log_observation_path(ssm: GaussianSSM, states: ArrayLike, observations: ArrayLike) -> jax.Array:
+    """The observation part of ``log_joint``: ``sum_t log p(o_t | s_t)``, NaN entries marginalized.
+
+    It involves only the observation model (``observation_fn``,
+    ``observation_cov``), which the learners know: an M-step that changes the
+    dynamics leaves it unchanged.
+
+    Args:
+      ssm: the model (only its observation model is used).
+      states: ``(T+1, D)``.
+      observations: ``(T+1, O)``.
+
+    Returns:
+      ``()``.
+    """
+    states = jnp.asarray(states)
+    observations = jnp.asarray(observations)
 
     def _obs(state, observation):
         filled, mask = observation_mask(observation)
@@ -279,5 +299,4 @@ def log_joint(ssm: GaussianSSM, states: ArrayLike, observations: ArrayLike, acti
         pred = ssm.observation_fn(state) * mask
         return linalg.mvn_log_prob(filled, pred, linalg.cholesky(cov)) - missing_log_norm(mask)
 
-    obs = jnp.sum(jax.vmap(_obs)(states, observations))
-    return init + trans + obs
+    return jnp.sum(jax.vmap(_obs)(states, observations))

@@ -17,12 +17,12 @@ data association (a handful of detections against a few dozen landmarks).
 
 Masks give padded problems: entries with ``row_mask[i] = False`` or
 ``col_mask[j] = False`` are treated as absent, and the result equals scipy's
-on the submatrix of present rows and columns. They are reduced to one full
-problem exactly: absent rows cost 0 everywhere (they absorb leftover columns
-without changing the optimum), and present rows pay a constant ``big >
-min(n, m) * (max - min)`` for an absent column, so a solution never uses more
-absent columns than it must (only when present rows outnumber present
-columns, which scipy resolves the same way: those rows stay unassigned).
+on the submatrix of present rows and columns. Absent rows are never
+inserted (their searches take no step), and present rows pay a constant
+``big > min(n, m) * (max - min)`` for an absent column, so a solution never
+uses more absent columns than it must (only when present rows outnumber
+present columns, which scipy resolves the same way: those rows stay
+unassigned).
 """
 
 from __future__ import annotations
@@ -54,12 +54,15 @@ class _Search(NamedTuple):
     col: jax.Array  # () int32 column reached last
 
 
-def _hungarian(cost: jax.Array) -> jax.Array:
-    """Matches every row of a finite ``(n, m)`` cost, ``n <= m``; returns ``match (m+1,)``.
+def _hungarian(cost: jax.Array, row_mask: jax.Array) -> jax.Array:
+    """Matches every present row of a finite ``(n, m)`` cost, ``n <= m``; returns ``match (m+1,)``.
 
     ``match[j]`` (``j = 1..m``) is the 1-based row assigned to column ``j - 1``,
     or 0. Indices are shifted by one so that row 0 and column 0 can serve as
-    the virtual source of each search, as in the classical formulation.
+    the virtual source of each search, as in the classical formulation. A row
+    with ``row_mask`` False is not inserted (its search takes no step), so
+    under ``vmap`` a batch whose problems share their absent rows (e.g. the
+    particles of one observation) skips those rows' searches altogether.
     """
     n, m = cost.shape
     dtype = cost.dtype
@@ -69,6 +72,7 @@ def _hungarian(cost: jax.Array) -> jax.Array:
     def _insert_row(row, carry):
         """Adds ``row`` to the matching by one shortest augmenting path."""
         u, v, match, way = carry
+        present = row_mask[row - 1]
         match = match.at[0].set(row)
         start = _Search(
             u,
@@ -98,7 +102,8 @@ def _hungarian(cost: jax.Array) -> jax.Array:
             min_slack = jnp.where(used, min_slack, min_slack - delta)
             return _Search(u, v, s.match, way, min_slack, used, nxt)
 
-        found = jax.lax.while_loop(lambda s: s.match[s.col] != 0, _grow, _grow(start))
+        # Until the tree reaches a free column; the start (column 0, matched to ``row``) always grows once.
+        found = jax.lax.while_loop(lambda s: present & (s.match[s.col] != 0), _grow, start)
 
         def _flip(state):
             """Moves one step back along the alternating path, re-matching its column."""
@@ -171,7 +176,7 @@ def linear_sum_assignment(
     big = (min(n, m) + 1) * spread + 1.0
     reduced = jnp.where(present, cost - lowest, big)
     reduced = jnp.where(row_mask[:, None], reduced, 0.0)
-    match = _hungarian(reduced)
+    match = _hungarian(reduced, row_mask)
 
     rows = match[1:] - 1  # (m,) row of each column, -1 if free
     valid = (rows >= 0) & col_mask & row_mask[jnp.maximum(rows, 0)]

@@ -12,10 +12,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy import special
+from scipy import special, stats
 
 from embrl_jax import extended_kalman_smoother, gaussian_expected_log_joint, log_joint, sample_gaussian_posterior
-from embrl_jax.elbo import gaussian_entropy, particle_entropy, particle_expected_log_joint, weighted_particle_entropy
+from embrl_jax.elbo import (
+    gaussian_entropy,
+    particle_entropy,
+    particle_expected_log_joint,
+    particle_observation_terms,
+    weighted_particle_entropy,
+)
 from embrl_jax.filters.particle import ancestral_paths, backward_simulation_smoother, bootstrap_particle_filter
 from tests.reference import kalman_reference, random_linear_model, simulate, to_ssm
 
@@ -210,13 +216,32 @@ def test_custom_observation_log_prob_in_q(x64):
     @jax.jit
     def both(paths):
         ssm = to_ssm(MODEL, jnp.float64)
+        gaussian_terms = particle_observation_terms(ssm, paths, obs)
+        custom_terms = particle_observation_terms(ssm, paths, obs, log_prob)
         return (
             particle_expected_log_joint(ssm, paths, obs, ACTIONS),
             particle_expected_log_joint(ssm, paths, obs, ACTIONS, observation_log_prob=log_prob),
+            # Precomputed observation terms (what the M-steps reuse) give the same Q.
+            particle_expected_log_joint(ssm, paths, obs, ACTIONS, observation_terms=gaussian_terms),
+            particle_expected_log_joint(ssm, paths, obs, ACTIONS, observation_terms=custom_terms),
+            gaussian_terms,
+            custom_terms,
         )
 
-    default, custom = both(jnp.asarray(np.random.default_rng(5).normal(size=(7, T + 1, 2))))
+    paths = np.random.default_rng(5).normal(size=(7, T + 1, 2))
+    default, custom, from_gaussian, from_custom, gaussian_terms, custom_terms = both(jnp.asarray(paths))
     np.testing.assert_allclose(custom, default, rtol=1e-12)
+    np.testing.assert_allclose(from_gaussian, default, rtol=1e-12)
+    np.testing.assert_allclose(from_custom, default, rtol=1e-12)
+    # The terms against NumPy: sum_t log N(o_t; C s_t + d, R) over each step's observed entries.
+    expected = np.zeros(len(paths))
+    for m, t in np.ndindex(len(paths), T + 1):
+        seen = np.isfinite(obs[t])
+        if seen.any():
+            mean = (MODEL.C @ paths[m, t] + MODEL.d)[seen]
+            expected[m] += stats.multivariate_normal.logpdf(obs[t][seen], mean, MODEL.R[np.ix_(seen, seen)])
+    np.testing.assert_allclose(gaussian_terms, expected, rtol=1e-10)
+    np.testing.assert_allclose(custom_terms, expected, rtol=1e-10)
 
 
 def test_monte_carlo_q_gradient_matches_closed_form(x64):
@@ -278,6 +303,20 @@ def test_bad_arguments_raise_naming_them():
             "log_weights",
             lambda: particle_expected_log_joint(ssm, jnp.zeros((3, T + 1, 2)), OBS32, ACT32, log_weights=jnp.zeros(4)),
         ),
+        (
+            "observation_terms must have shape",
+            lambda: particle_expected_log_joint(
+                ssm, jnp.zeros((3, T + 1, 2)), OBS32, ACT32, observation_terms=jnp.zeros(4)
+            ),
+        ),
+        (
+            "not both",
+            lambda: particle_expected_log_joint(
+                ssm, jnp.zeros((3, T + 1, 2)), OBS32, ACT32, observation_log_prob=lambda s, o: 0.0,
+                observation_terms=jnp.zeros(3),
+            ),
+        ),
+        ("trajectories", lambda: particle_observation_terms(ssm, jnp.zeros((T + 1, 2)), OBS32)),
         ("trajectories", lambda: particle_entropy(jnp.zeros((T + 1, 2)))),
         ("estimator", lambda: particle_entropy(jnp.zeros((3, T + 1, 2)), "joint")),
         ("particles", lambda: weighted_particle_entropy(jnp.zeros((T + 1, 2)), jnp.zeros(T + 1))),

@@ -66,6 +66,39 @@ def test_config_validation_names_the_field():
         em.EMConfig(entropy_estimator="plug-in")
 
 
+@pytest.mark.parametrize("m_step_samples", [None, 2])
+def test_m_steps_reuse_the_e_steps_observation_terms(m_step_samples):
+    """The observation model is known, so the gated M-steps add the E-step's per-path observation terms
+    to Q instead of evaluating the task's observation density again (with landmark_nav's data
+    association that is one assignment per path and time step, most of a step's cost). Counted at
+    trace time: the whole model-learning step calls the density where its E-step does, and no more."""
+    calls = []
+
+    def counted():  # a new function each time: jax caches traces of the same one
+        def log_prob(state, observation):
+            calls.append(None)
+            return -0.5 * jnp.sum((observation - state) ** 2)
+
+        return log_prob
+
+    env = _env(LINEAR)
+    env.observation_log_prob = counted()
+    config = em.EMConfig(num_particles=8, num_smoothed=4, m_steps=3, em_iterations=2, hidden=(4,),
+                         m_step_samples=m_step_samples)
+    _, batch = _data(0, 2, 5)
+    state = em.em_init(jax.random.key(0), env, config)
+    out = jax.eval_shape(lambda k, s: em.model_learning_step(k, s, batch, env, config), jax.random.key(1), state)
+    per_step = len(calls)
+    calls.clear()
+    ssm = models.dynamics_ssm(state.dynamics, env)
+    observations, actions, select = batch.observations[0], batch.actions[0], jnp.asarray(True)
+    e_step = lambda k: em.e_step(k, ssm, ssm, observations, actions, config, select, counted())
+    jax.eval_shape(e_step, jax.random.key(1))
+    assert len(calls) > 0
+    assert per_step == len(calls)
+    assert out[0].dynamics.chol_raw.shape == state.dynamics.chol_raw.shape
+
+
 @pytest.mark.slow
 def test_ek_embrl_identifies_a_linear_gaussian_system():
     env = _env(LINEAR)
