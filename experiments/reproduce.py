@@ -21,7 +21,12 @@ without compiling anything, an unfinished one resumes from its last
 checkpoint (``embrl train --resume``), a method the table gained since runs
 from scratch. A run folder with other settings (other seeds, ``--set``, task
 constants) is an error: pass another ``--runs``. ``--outer-steps`` may grow
-a finished run (it resumes to the new count).
+a finished run (it resumes to the new count). Run folders are not
+committed, but the results folder is: a method with no run folder whose
+finished curve the results folder holds, recorded there under the same
+setup, is kept from it (``committed_runs``) and not trained again, so a
+method added to a panel joins the committed ones (delete its
+``metrics/<method>.csv`` to train it again).
 
 After each method, ``OUT/<panel>/`` is rewritten from the finished run
 folders: ``metrics/<method>.csv`` (the run's metrics.csv), ``summary.csv``
@@ -322,7 +327,7 @@ def run_method(directory: str, task: str, env_args: dict, env, seeds: int, confi
 
 class Finished(typing.NamedTuple):
     method: str
-    directory: str
+    directory: str | None  # the run folder; None for a run kept from the committed results (committed_runs)
     curve: typing.Any  # cli.plots.Curve over every outer step
     seconds: float
     machines: str
@@ -350,6 +355,42 @@ def finished_runs(runs_root: str, name: str, panel: Panel, env, seeds: int, conf
         commits = tuple(dict.fromkeys(s.get("commit") or "unknown" for s in sessions))
         out.append(Finished(method, directory, curve, seconds, machines, commits))
     return out
+
+
+def committed_runs(out: str, name: str, panel: Panel, setup: dict, seeds: int, steps: dict) -> dict[str, Finished]:
+    """The finished methods of the results folder ``OUT/<panel>/`` as committed, where its setup is this one.
+
+    A results folder keeps each method's metrics.csv, wall time, machine and
+    training commits, but not its run folder (``runs/`` is not committed).
+    Read before the folder is rewritten, they let a method that is added to
+    a panel (e.g. with ``--methods dreamerv3``) join the methods trained in
+    earlier sessions without training those again. Only a folder whose
+    setup.json records the same setup (task, constants, seeds, every
+    setting that differs from ``TrainConfig``'s defaults, the random
+    return) is used, and only methods with all ``steps[method]`` outer steps.
+    """
+    folder = os.path.join(out, name)
+    try:
+        with open(os.path.join(folder, "setup.json")) as f:
+            record = json.load(f)
+        with open(os.path.join(folder, "summary.csv"), newline="") as f:
+            summary = {row["method"]: row for row in csv.DictReader(f)}
+    except (OSError, ValueError):
+        return {}
+    if record.get("setup") != json.loads(json.dumps(setup)):
+        return {}
+    kept = {}
+    for method in panel.methods:
+        path = os.path.join(folder, "metrics", f"{method}.csv")
+        if method not in summary or not os.path.isfile(path):
+            continue
+        curve = plots.metrics_curve(path, seeds, method, panel.task)
+        if curve.returns.shape[1] < steps[method]:
+            continue
+        row = summary[method]
+        commits = tuple(record.get("trained_at", {}).get(method, ())) or ("unknown",)
+        kept[method] = Finished(method, None, curve, float(row["wall_s"] or 0.0), row["machine"] or "unknown", commits)
+    return kept
 
 
 def summary_rows(name: str, panel: Panel, done: list[Finished], random: float) -> list[dict]:
@@ -446,7 +487,8 @@ def write_panel(out: str, name: str, panel: Panel, done: list[Finished], random:
     for stale in set(os.listdir(metrics)) - kept:
         os.remove(os.path.join(metrics, stale))
     for f in done:
-        shutil.copyfile(os.path.join(f.directory, runs.METRICS), os.path.join(metrics, f"{f.method}.csv"))
+        if f.directory is not None:  # a run kept from the committed results has its file there already
+            shutil.copyfile(os.path.join(f.directory, runs.METRICS), os.path.join(metrics, f"{f.method}.csv"))
     rows = summary_rows(name, panel, done, random)
     write_summary(os.path.join(folder, "summary.csv"), rows)
     plot_panels([(panel, done, random)], os.path.join(folder, "figure.png"))
@@ -543,15 +585,21 @@ def run_panel(args, name: str, methods: tuple[str, ...], overrides: dict, out: s
     random = random_return(args.runs, name, env)
     setup["random_return"]["value"] = random
     record = _record(os.path.join(out, name), setup, command)
+    steps = {m: c.num_outer_steps for m, c in configs.items()}
+    committed = committed_runs(out, name, panel, setup, args.seeds, steps)
 
     def refresh():
-        """The results folder rewritten from the finished run folders."""
-        done = finished_runs(args.runs, name, panel, env, args.seeds, configs)
+        """The results folder rewritten from the finished run folders, and the committed runs of methods without one."""
+        trained = {f.method: f for f in finished_runs(args.runs, name, panel, env, args.seeds, configs)}
+        done = [trained.get(m) or committed[m] for m in panel.methods if m in trained or m in committed]
         return done, write_panel(out, name, panel, done, random, record)
 
     code, written = 0, None
     for method in methods:
         directory = os.path.join(args.runs, name, method)
+        if method in committed and not os.path.isfile(os.path.join(directory, runs.CONFIG)):
+            print(f"reproduce: {name} {method}: kept from {os.path.join(out, name)}", flush=True)
+            continue
         code, what = run_method(directory, panel.task, env_args, env, args.seeds, configs[method])
         print(f"reproduce: {name} {method}: {what} ({directory})", flush=True)
         if code:

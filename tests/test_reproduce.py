@@ -5,8 +5,10 @@ The end-to-end test trains Fig. 1f's TSR (through an EKF, known Q) on a
 outer steps, in this process, then kills the run after its first outer step
 by hand (the rows and checkpoint of the second removed) and reruns the same
 command: it resumes to the same metrics.csv, and a third run trains and
-changes nothing. One method only, since each costs a compilation (about
-10 s here); the summary's columns with several methods and the five-panel
+changes nothing; with the run folders deleted (a fresh checkout), a fourth
+keeps the run from the committed results folder. One method only, since
+each costs a compilation (about 10 s here); the summary's columns with
+several methods and the five-panel
 figure are checked on made-up curves.
 """
 
@@ -109,6 +111,19 @@ def test_fig1f_writes_its_results_and_resumes(tmp_path, capsys, monkeypatch):
     with pytest.raises(SystemExit, match="holds a run with other settings"):
         reproduce.main([*argv, "--seeds", "3"])
     assert _snapshot(root) == before
+
+    # A fresh checkout has the committed results but no run folders: the method is kept from the results
+    # folder, not trained again, and the folder keeps its numbers and commits.
+    results = _snapshot(out / "fig1f" / "metrics"), _read(out / "fig1f" / "summary.csv")
+    shutil.rmtree(root)
+    capsys.readouterr()
+    assert reproduce.main(argv) == 0
+    assert "fig1f tsr: kept from" in capsys.readouterr().out
+    assert not (root / "fig1f" / "tsr").exists()
+    assert (_snapshot(out / "fig1f" / "metrics"), _read(out / "fig1f" / "summary.csv")) == results
+    assert json.loads(_read(out / "fig1f" / "setup.json"))["trained_at"] == setup["trained_at"]
+    # Under another setup the committed run does not count: it trains again.
+    assert reproduce.committed_runs(str(out), "fig1f", reproduce.PANELS["fig1f"], {"seeds": 3}, 2, {"tsr": 2}) == {}
 
 
 @pytest.mark.parametrize(

@@ -28,19 +28,24 @@ class Curve(typing.NamedTuple):
 
 def load_curve(directory: str) -> Curve:
     """Evaluation returns of a run folder, over the outer steps that every seed has reached."""
+    run = read_run(directory)
+    return metrics_curve(os.path.join(directory, METRICS), run.seeds, run.config.method, run.env)
+
+
+def metrics_curve(path: str, seeds: int, label: str, env: str) -> Curve:
+    """The ``Curve`` of a metrics.csv at ``path`` of ``seeds`` seeds, over the outer steps every seed has reached."""
     import numpy as np
 
-    run = read_run(directory)
-    rows = read_metrics(os.path.join(directory, METRICS))
-    last = complete_through(rows, run.seeds)
-    table = np.full((run.seeds, last), np.nan)
+    rows = read_metrics(path)
+    last = complete_through(rows, seeds)
+    table = np.full((seeds, last), np.nan)
     steps = np.zeros(last)
     for r in rows:
         k = int(r["outer_step"])
         if 1 <= k <= last:
             table[int(r["seed"]), k - 1] = float(r["eval_return"])
             steps[k - 1] = float(r["env_steps"])
-    return Curve(run.config.method, run.env, steps, table)
+    return Curve(label, env, steps, table)
 
 
 def draw_curves(ax, curves: list[Curve], colors: list[str] | None = None) -> None:
