@@ -313,6 +313,7 @@ def run(args, arms: dict[str, TrainConfig], title: str, default_out: str, comman
     num_datasets, runs = trials(args)
     out = args.out or default_out
     os.makedirs(out, exist_ok=True)
+    code = commit()  # before this run writes into the folder (a committed results folder would read as -dirty)
     record = _open_record(out, _setup(args, runs), {n: repr(c) for n, c in arms.items()}, command)
     _write_json(os.path.join(out, "setup.json"), record)
     env = envs.make(TASK) if args.horizon is None else envs.make(TASK, horizon=args.horizon)
@@ -321,7 +322,7 @@ def run(args, arms: dict[str, TrainConfig], title: str, default_out: str, comman
         jax.random.key(123)))
     paths = {name: os.path.join(out, name) for name in ("runs.csv", "steps.csv", "summary.csv", "table.md")}
     rows, steps = _read_csv(paths["runs.csv"]), _read_csv(paths["steps.csv"])
-    compiled, code = {}, commit()
+    compiled = {}
     for d in range(num_datasets):
         data = None
         for name, cfg in arms.items():
