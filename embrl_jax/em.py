@@ -216,8 +216,8 @@ def expected_log_joint(
     """``Q(phi; q)`` of one trajectory for either posterior type; ``()``.
 
     ``observation_terms``: a particle posterior's precomputed
-    ``particle_observation_terms`` ``(M,)`` (then ``observation_log_prob`` is
-    not evaluated); None for a Gaussian posterior.
+    ``particle_observation_terms`` ``(M,)``, instead of an
+    ``observation_log_prob``; None for a Gaussian posterior.
     """
     if isinstance(posterior, ParticlePosterior):
         return particle_expected_log_joint(
@@ -225,7 +225,7 @@ def expected_log_joint(
             posterior.trajectories,
             observations,
             actions,
-            observation_log_prob=None if observation_terms is not None else observation_log_prob,
+            observation_log_prob=observation_log_prob,
             observation_terms=observation_terms,
         )
     return gaussian_expected_log_joint(ssm, posterior, observations, actions)
@@ -605,8 +605,8 @@ def _scored(out: EStepOut, ctx: _Context) -> _Scored:
 def _batch_q(dynamics: models.DynamicsParams, scored: _Scored, ctx: _Context) -> jax.Array:
     """Mean of ``Q(q, phi)`` (nats per trajectory) over the batch's valid trajectories, under the learned model."""
     ssm = models.dynamics_ssm(dynamics, ctx.env)
-    obs_log_prob = getattr(ctx.env, "observation_log_prob", None)
-    one = lambda posterior, o, a, terms: expected_log_joint(ssm, posterior, o, a, obs_log_prob, terms)
+    # A particle posterior always carries its E-step's observation terms; a Gaussian one uses the Gaussian model.
+    one = lambda posterior, o, a, terms: expected_log_joint(ssm, posterior, o, a, observation_terms=terms)
     values = jax.vmap(one)(scored.posterior, scored.observations, scored.actions, scored.observation_terms)
     return _masked_mean(values, scored.valid)
 

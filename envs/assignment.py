@@ -174,8 +174,7 @@ def linear_sum_assignment(
     lowest = jnp.where(any_present, lowest, 0.0)
     spread = jnp.where(any_present, highest - lowest, 0.0)
     big = (min(n, m) + 1) * spread + 1.0
-    reduced = jnp.where(present, cost - lowest, big)
-    reduced = jnp.where(row_mask[:, None], reduced, 0.0)
+    reduced = jnp.where(present, cost - lowest, big)  # absent rows are never read: _hungarian skips them
     match = _hungarian(reduced, row_mask)
 
     rows = match[1:] - 1  # (m,) row of each column, -1 if free
