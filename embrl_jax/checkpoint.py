@@ -20,7 +20,9 @@ continues bit-for-bit like an uninterrupted one (``Trainer.chunk`` after
 ([3], [4])
 
 Arrays keep their sharding: ``restore`` places each array like the
-corresponding leaf of ``like`` (e.g. a seed-sharded state), and on several
+corresponding leaf of ``like`` (e.g. a seed-sharded state; an uncommitted
+leaf, as ``Trainer.init`` returns, comes back uncommitted, so that a jitted
+``Trainer.chunk`` does not compile again for the restored state), and on several
 hosts every process calls ``save`` and ``restore`` on a folder they all see.
 """
 
@@ -226,7 +228,23 @@ def restore(directory: str, like, step: int | None = None):
                 f"{np.shape(got)} {np.asarray(got).dtype} where {np.shape(want)} {np.asarray(want).dtype} was expected"
             )
     rewrapped = [
-        jax.random.wrap_key_data(got, impl=jax.random.key_impl(orig)) if _is_key(orig) else got
+        jax.random.wrap_key_data(_placed_like(orig, got), impl=jax.random.key_impl(orig))
+        if _is_key(orig)
+        else _placed_like(orig, got)
         for orig, got in zip(jax.tree.leaves(like), leaves_got)
     ]
     return jax.tree.unflatten(treedef, rewrapped)
+
+
+def _placed_like(like, got):
+    """``got`` uncommitted where ``like`` is an uncommitted array (e.g. ``Trainer.init``'s output).
+
+    orbax returns committed arrays, and ``jax.jit`` compiles a committed
+    argument apart from an uncommitted one of the same sharding: a restored
+    state would compile again a chunk already compiled for the template (10 s
+    for the tiny pendulum run on 2 CPU cores). Committed templates (the
+    command's seed-sharded states) keep orbax's arrays.
+    """
+    if not isinstance(like, jax.Array) or like.committed or len(like.devices()) != 1:
+        return got
+    return jax.numpy.asarray(np.asarray(got))  # through the host: the public way to an uncommitted array

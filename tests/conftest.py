@@ -46,23 +46,34 @@ def x64():
 
 # Files that take longest, started first: with ``--dist loadfile`` each file
 # runs on one worker, and a long file that starts last ends the suite last.
+# The order is the files' worker-seconds in a profile of the whole suite
+# (``python -m benchmarks.suite_profile``, 2 cores, 2 workers), longest first;
+# ``--no-loadscope-reorder`` (pyproject.toml) keeps it: by default pytest-xdist
+# (3.5 and later) queues the files by their number of tests instead, which
+# started the one-test ``test_learning.py`` (81 s) among the last.
 _LONG_FIRST = (
-    "tests/test_cli.py",
     "tests/test_faults.py",
     "tests/test_learners.py",
+    "tests/test_cli.py",
     "tests/test_ror.py",
     "tests/test_em.py",
+    "tests/test_learning.py",
+    "tests/test_em_tasks.py",
+    "tests/test_em_tasks_cartpole.py",
+    "tests/test_offline.py",
+    "tests/test_em_gate.py",
     "tests/test_train.py",
     "tests/filters/test_particle.py",
-    "tests/test_em_gate.py",
     "tests/test_ppo.py",
-    "tests/test_learning.py",
-    "tests/test_em_tasks_cartpole.py",
-    "tests/test_em_tasks.py",
-    "tests/dreamer/test_trainer.py",
-    "tests/test_reproduce.py",
-    "tests/filters/test_outliers.py",
     "tests/test_em_tasks_diff_drive.py",
+    "tests/test_learning_or.py",
+    "tests/test_checkpoint.py",
+    "tests/dreamer/test_trainer.py",
+    "tests/dreamer/test_world_model.py",
+    "tests/filters/test_outliers.py",
+    "tests/test_em_particle.py",
+    "tests/test_em_options.py",
+    "tests/test_reproduce.py",
 )
 
 

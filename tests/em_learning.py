@@ -16,28 +16,41 @@ def dataset(env, num, seed):
     return jax.jit(jax.vmap(lambda k: rollout(k, env, random_policy)))(jax.random.split(jax.random.key(seed), num))
 
 
+_RUNS: dict = {}  # (regression?, id(env), config, steps, batch_size, state_dim) -> (env, jitted run)
+
+
 def learn(method, env, data, config, steps, batch_size=16):
-    """``steps`` model-learning steps on random batches of ``data``, one jitted scan."""
-    num = data.actions.shape[0]
+    """``steps`` model-learning steps on random batches of ``data``, one jitted scan.
+
+    ``method``: ``"tsr"`` (regression on the states), ``"or"`` (regression on
+    the observations) or anything else (EM with ``config``'s estimator). The
+    data are arguments of the jitted scan, not constants in it, so that TSR and
+    OR on a task whose observations have the states' shape (pendulum,
+    diff_drive) run one compiled program.
+    """
+    regression = method in ("tsr", "or")
     state_dim = env.obs_dim if method == "or" else env.state_dim
+    inputs = data.states if method == "tsr" else data.observations
+    cache_key = (regression, id(env), config, steps, batch_size, state_dim)
+    if cache_key not in _RUNS:
+        _RUNS[cache_key] = (env, _make_run(regression, env, config, steps, batch_size, state_dim))
+    return _RUNS[cache_key][1](jax.random.key(1), inputs, data.actions, data.rewards)
 
-    def _step(state, key):
-        """One model-learning step on a random batch."""
-        key_batch, key_step = jax.random.split(key)
-        idx = jax.random.choice(key_batch, num, (batch_size,), replace=False)
-        if method == "tsr":
-            return em.regression_step(key_step, state, data.states[idx], data.actions[idx], data.rewards[idx], config, False)
-        if method == "or":
-            return em.regression_step(
-                key_step, state, data.observations[idx], data.actions[idx], data.rewards[idx], config, False
-            )
-        batch = em.Batch(data.observations[idx], data.actions[idx], data.rewards[idx])
-        return em.model_learning_step(key_step, state, batch, env, config)
 
-    @optimized_jit
-    def run(key):
+def _make_run(regression, env, config, steps, batch_size, state_dim):
+    def run(key, inputs, actions, rewards):
+        num = actions.shape[0]
+
+        def _step(state, key):
+            """One model-learning step on a random batch."""
+            key_batch, key_step = jax.random.split(key)
+            idx = jax.random.choice(key_batch, num, (batch_size,), replace=False)
+            if regression:
+                return em.regression_step(key_step, state, inputs[idx], actions[idx], rewards[idx], config, False)
+            return em.model_learning_step(key_step, state, em.Batch(inputs[idx], actions[idx], rewards[idx]), env, config)
+
         key_init, key_steps = jax.random.split(key)
         state = em.em_init(key_init, env, config, state_dim=state_dim)
         return jax.lax.scan(_step, state, jax.random.split(key_steps, steps))
 
-    return run(jax.random.key(1))
+    return optimized_jit(run)

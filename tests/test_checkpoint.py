@@ -31,6 +31,7 @@ def test_restored_run_continues_exactly(tmp_path, setup):
     restored = checkpoint.restore(tmp_path, train.init(jax.random.key(5)))
     assert int(restored.outer_step) == 1
     _, resumed = chunk(restored, 1)
+    assert chunk._cache_size() == 1  # the restored state is laid out like the template: no second compilation
     for a, b in zip(uninterrupted, resumed):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert checkpoint.latest_step(tmp_path) == 1
