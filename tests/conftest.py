@@ -11,7 +11,7 @@ optimizations are off for the session, except where a test asks for them
 separate closures (``jax.jit``'s in-memory cache keys on the function object,
 so each would compile it again); one persistent compilation cache per
 session, in a fresh temporary folder, lets the second build load the first
-one's executable (every program is stored, small ones too). It starts empty, so no result depends
+one's executable. It starts empty, so no result depends
 on an earlier run. The pytest-xdist workers (``-n`` in pyproject.toml) inherit
 the folder from the controlling process through ``_CACHE_VARIABLE``.
 """
@@ -35,11 +35,7 @@ if _CACHE_VARIABLE not in os.environ:
     _CACHE = tempfile.TemporaryDirectory(prefix="embrl-jax-test-cache-")  # removed when the session ends
     os.environ[_CACHE_VARIABLE] = _CACHE.name
 jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VARIABLE])
-# Every program, however quick to compile: the two workers and the modules repeat
-# many small ones (the fast tier, on 2 cores shared with another job: 721 served
-# from the cache, small compilations 145 -> 121 s, worker-seconds 522 -> 506,
-# against a minimum of 1 s, which served none).
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 @pytest.fixture
