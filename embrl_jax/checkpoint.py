@@ -245,6 +245,6 @@ def _placed_like(like, got):
     for the tiny pendulum run on 2 CPU cores). Committed templates (the
     command's seed-sharded states) keep orbax's arrays.
     """
-    if not isinstance(like, jax.Array) or like.committed or len(like.devices()) != 1:
+    if not isinstance(like, jax.Array) or like.committed:  # an uncommitted array is on one device
         return got
     return jax.numpy.asarray(np.asarray(got))  # through the host: the public way to an uncommitted array

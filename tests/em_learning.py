@@ -1,5 +1,7 @@
 """Shared pieces of the EM-on-task tests: random-action datasets and a jitted scan of model-learning steps."""
 
+import functools
+
 import jax
 
 from embrl_jax import em
@@ -16,9 +18,6 @@ def dataset(env, num, seed):
     return jax.jit(jax.vmap(lambda k: rollout(k, env, random_policy)))(jax.random.split(jax.random.key(seed), num))
 
 
-_RUNS: dict = {}  # (regression?, id(env), config, steps, batch_size, state_dim) -> (env, jitted run)
-
-
 def learn(method, env, data, config, steps, batch_size=16):
     """``steps`` model-learning steps on random batches of ``data``, one jitted scan.
 
@@ -28,29 +27,24 @@ def learn(method, env, data, config, steps, batch_size=16):
     OR on a task whose observations have the states' shape (pendulum,
     diff_drive) run one compiled program.
     """
-    regression = method in ("tsr", "or")
     state_dim = env.obs_dim if method == "or" else env.state_dim
     inputs = data.states if method == "tsr" else data.observations
-    cache_key = (regression, id(env), config, steps, batch_size, state_dim)
-    if cache_key not in _RUNS:
-        _RUNS[cache_key] = (env, _make_run(regression, env, config, steps, batch_size, state_dim))
-    return _RUNS[cache_key][1](jax.random.key(1), inputs, data.actions, data.rewards)
+    return _run(jax.random.key(1), inputs, data.actions, data.rewards,
+                method in ("tsr", "or"), env, config, steps, batch_size, state_dim)
 
 
-def _make_run(regression, env, config, steps, batch_size, state_dim):
-    def run(key, inputs, actions, rewards):
-        num = actions.shape[0]
+@functools.partial(optimized_jit, static_argnums=(4, 5, 6, 7, 8, 9))
+def _run(key, inputs, actions, rewards, regression, env, config, steps, batch_size, state_dim):
+    num = actions.shape[0]
 
-        def _step(state, key):
-            """One model-learning step on a random batch."""
-            key_batch, key_step = jax.random.split(key)
-            idx = jax.random.choice(key_batch, num, (batch_size,), replace=False)
-            if regression:
-                return em.regression_step(key_step, state, inputs[idx], actions[idx], rewards[idx], config, False)
-            return em.model_learning_step(key_step, state, em.Batch(inputs[idx], actions[idx], rewards[idx]), env, config)
+    def _step(state, key):
+        """One model-learning step on a random batch."""
+        key_batch, key_step = jax.random.split(key)
+        idx = jax.random.choice(key_batch, num, (batch_size,), replace=False)
+        if regression:
+            return em.regression_step(key_step, state, inputs[idx], actions[idx], rewards[idx], config, False)
+        return em.model_learning_step(key_step, state, em.Batch(inputs[idx], actions[idx], rewards[idx]), env, config)
 
-        key_init, key_steps = jax.random.split(key)
-        state = em.em_init(key_init, env, config, state_dim=state_dim)
-        return jax.lax.scan(_step, state, jax.random.split(key_steps, steps))
-
-    return optimized_jit(run)
+    key_init, key_steps = jax.random.split(key)
+    state = em.em_init(key_init, env, config, state_dim=state_dim)
+    return jax.lax.scan(_step, state, jax.random.split(key_steps, steps))
