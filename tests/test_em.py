@@ -115,31 +115,35 @@ def test_ek_embrl_identifies_a_linear_gaussian_system():
         return jax.lax.scan(_step, state, jax.random.split(key, 40))
 
     state, infos = learn(jax.random.key(1), state)
-    true_ssm = reference.to_ssm(LINEAR, jnp.float32)
-    learned_ssm = models.dynamics_ssm(state.dynamics, env)
-    log_lik = jax.jit(jax.vmap(lambda o, a, s=None: extended_kalman_filter(learned_ssm, o, a).log_likelihood))
-    true_ll = jax.vmap(lambda o, a: extended_kalman_filter(true_ssm, o, a).log_likelihood)
-    start_ll = models.dynamics_ssm(em.em_init(jax.random.key(0), env, config).dynamics, env)
-    start = float(jnp.mean(jax.vmap(lambda o, a: extended_kalman_filter(start_ll, o, a).log_likelihood)(
-        batch.observations, batch.actions)))  # fmt: skip
-    ll_true = float(jnp.mean(true_ll(batch.observations, batch.actions)))
-    ll_learned = float(jnp.mean(log_lik(batch.observations, batch.actions)))
+    # One-step error on true states: the true model's is the noise variance (0.01).
+    clean = np.einsum("ij,btj->bti", A_TRUE, states[:, :-1]) + np.einsum("ij,btj->bti", B_TRUE, np.asarray(batch.actions))
+    noisy_err_true = float(np.mean((states[:, 1:] - clean) ** 2))
+
+    @jax.jit
+    def evaluate(start_dynamics, dynamics, states, clean):
+        """Mean log-likelihoods (start, true, learned), one-step errors (noisy, clean) and Q's diagonal: one program."""
+
+        def mean_log_lik(ssm):
+            filter_one = lambda o, a: extended_kalman_filter(ssm, o, a).log_likelihood
+            return jnp.mean(jax.vmap(filter_one)(batch.observations, batch.actions))
+
+        lls = [mean_log_lik(models.dynamics_ssm(start_dynamics, env)), mean_log_lik(reference.to_ssm(LINEAR, jnp.float32)),
+               mean_log_lik(models.dynamics_ssm(dynamics, env))]  # fmt: skip
+        errors = [em.one_step_error(dynamics, states, batch.actions), em.one_step_error(dynamics, states, batch.actions, clean)]
+        return lls, errors, jnp.diag(models.noise_cov(dynamics))
+
+    start_dynamics = em.em_init(jax.random.key(0), env, config).dynamics
+    (start, ll_true, ll_learned), (noisy_err, model_err), q_diag = jax.tree.map(
+        np.asarray, evaluate(start_dynamics, state.dynamics, jnp.asarray(states, jnp.float32), jnp.asarray(clean, jnp.float32))
+    )
     # EM climbs from far below to (at least) the true model's likelihood; a flexible
     # model may exceed it slightly on finite data. Measured after 40 steps: -42.40
     # against the true model's -43.02; one-step error on noisy states 1.057x the
     # true model's, on clean ones 7.3e-4; Q_phi diagonal (0.0092, 0.0117).
     assert start < ll_true - 10.0
     assert ll_learned > ll_true - 1.0, (start, ll_learned, ll_true)
-    # One-step error on true states: the true model's is the noise variance (0.01).
-    clean = np.einsum("ij,btj->bti", A_TRUE, states[:, :-1]) + np.einsum("ij,btj->bti", B_TRUE, np.asarray(batch.actions))
-    noisy_err_true = float(np.mean((states[:, 1:] - clean) ** 2))
-    noisy_err = float(em.one_step_error(state.dynamics, jnp.asarray(states, jnp.float32), batch.actions))
-    model_err = float(
-        em.one_step_error(state.dynamics, jnp.asarray(states, jnp.float32), batch.actions, jnp.asarray(clean, jnp.float32))
-    )
     assert noisy_err < 1.3 * noisy_err_true, (noisy_err, noisy_err_true)
     assert model_err < 0.3 * float(np.mean(np.diag(LINEAR.Q)))
-    q_diag = np.diag(np.asarray(models.noise_cov(state.dynamics)))
     assert np.all(q_diag > 0.5 * 0.01) and np.all(q_diag < 2.0 * 0.01), q_diag
     assert np.all(np.isfinite(np.asarray(infos.elbo_after)))
 
