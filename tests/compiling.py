@@ -11,7 +11,7 @@ busy 2-core machine, alternating runs). XLA:CPU's fast-compile preset
 piece (``--xla_cpu_parallel_codegen_split_count=1``; splitting it, 32 parts by
 default, costs CPU time when the workers keep every core busy) cut the
 process CPU time of compiling the tiny P-EMBRL loop from 7.2 to 5.5 s and the
-ROR loop's from 5.3 to 3.6 s (alternating runs, the same results to the last
+ROR loop's from 5.3 to 3.6 s (back to back, the same results to the last
 digit), and the fast tier from 195 to 176 s (large compilations 79 -> 55
 worker-seconds, small ones 121 -> 107; back to back on a quiet machine).
 ``tests/conftest.py`` therefore adds
