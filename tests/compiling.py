@@ -21,9 +21,9 @@ generated machine code differs.
 
 The tests whose time is execution (learning thresholds, system
 identification, PPO learning) compile with ``optimized_jit``, which restores
-XLA's defaults (``_DEFAULT_LEVEL``) for that one program: with the quick settings they ran markedly
-slower (the PPO learning test 43 s against 34 s; 30 model-learning steps of
-ROR 27 s against 4-7 s). A long loop is not always execution-bound: the
+XLA's defaults (``_DEFAULT_LEVEL``) for that one program: with the quick
+settings they ran markedly slower (the PPO learning test 43 s against 34 s;
+30 model-learning steps of ROR 27 s against 4-7 s). A long loop is not always execution-bound: the
 occluded cart-pole's prior-assisted EM test took 36 s at the quick level
 against 67 s with ``optimized_jit``, the glitched-batch EK-EMBRL test 41 s
 against 57 s (``-n0``, one at a time), so measure both before choosing.
