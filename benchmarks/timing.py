@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
 import platform
 import time
@@ -33,10 +34,38 @@ def interleaved_medians(fns: dict, repeats: int) -> dict:
     return {name: float(np.median(ts)) for name, ts in times.items()}
 
 
+_PACKAGES = ("jaxlib", "flax", "optax", "numpy")
+"""Packages besides jax whose versions can change a run's numbers."""
+
+
+def _cpu() -> str:
+    """The CPU's model name and its widest x86 vector extension, from ``/proc/cpuinfo`` where there is one."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            first = f.read().split("\n\n")[0]  # the first processor's block
+    except OSError:
+        return ""
+    fields = {}
+    for line in first.splitlines():
+        key, _, value = line.partition(":")
+        fields[key.strip()] = value.strip()
+    name = fields.get("model name", "")
+    flags = fields.get("flags", "").split()
+    widest = next((f for f in ("avx512f", "avx2", "avx") if f in flags), None)
+    return ", ".join(part for part in (name, widest) if part)
+
+
 def machine() -> str:
-    """One line describing where the numbers came from."""
+    """One line describing where the numbers came from.
+
+    XLA:CPU compiles for the host's instruction set, and the other packages'
+    versions move rounding too, so both are part of it: the same code run in
+    two environments that differ in either can give other numbers.
+    """
     device = jax.devices()[0]
+    cpu = _cpu()
+    versions = ", ".join(f"{name} {importlib.metadata.version(name)}" for name in _PACKAGES)
     return (
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"jax {jax.__version__} on {device.platform}"
+        f"{platform.processor() or platform.machine()}{f' ({cpu})' if cpu else ''}, {os.cpu_count()} cores, "
+        f"jax {jax.__version__} on {device.platform} ({versions})"
     )

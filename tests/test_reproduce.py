@@ -58,6 +58,7 @@ def _check_results(panel, root):
     np.testing.assert_allclose(got, [*reproduce.interval(finals), min(finals), max(finals)], rtol=1e-5)
     assert row["normalized"] == "1" and row["normalized_low"] == "" and float(row["random_return"]) != 0
     assert float(row["wall_s"]) > 0 and "cpu" in row["machine"]
+    assert f"numpy {np.__version__}" in row["machine"]  # the versions that move rounding are recorded
     from matplotlib import image
 
     assert image.imread(str(panel / "figure.png")).ndim == 3
