@@ -52,11 +52,15 @@ ARMS = {
 DEFAULT_ARMS = ("smooth", "gated", "tsr")
 
 
-def fraction_table(steps_path: str, arms, every: int = 5) -> str:
-    """Markdown: mean (± 95% CI over runs) smoothed fraction per model-learning step for the P-EMBRL arms."""
+def fraction_table(steps_path: str, every: int = 5) -> str:
+    """Markdown: mean (± 95% CI over runs) smoothed fraction per model-learning step.
+
+    One column per P-EMBRL arm with rows in ``steps_path`` (in ``ARMS``
+    order), whichever command wrote them: a run of some arms keeps the others'.
+    """
     with open(steps_path, newline="") as f:
         rows = list(csv.DictReader(f))
-    arms = [a for a in arms if ARMS[a][0] == "p-embrl"]
+    arms = [a for a in ARMS if ARMS[a][0] == "p-embrl"]
     curves = {}
     for arm in arms:
         by_run: dict[tuple, dict[int, float]] = {}
@@ -93,7 +97,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     command = "python -m experiments.ablation " + " ".join(sys.argv[1:] if argv is None else argv)
     title = "§VII-D ablation (simulated landmark_nav): always smoothing vs ELBO-gated smoothing"
     summary = table3.run(args, arms, title, out, command)
-    table = fraction_table(os.path.join(out, "steps.csv"), names)
+    table = fraction_table(os.path.join(out, "steps.csv"))
     with open(os.path.join(out, "fraction.md"), "w") as f:
         f.write("# Fraction of batch trajectories whose M-steps used the smoother\n\n"
                 "Mean ± 95% CI over all runs, per model-learning step.\n\n" + table)

@@ -51,7 +51,7 @@ max of the returns over all runs, the normalized score (mean - random) /
 fraction and the wall seconds, plus a ``random`` row of 64 uniformly
 random-action episodes), ``table.md`` and
 ``setup.json`` (the setup, each method's config, the commands, the
-machine). ``wall`` is a block's seconds (compilation included in a method's
+latest machine and every machine that ran rows into the folder). ``wall`` is a block's seconds (compilation included in a method's
 first block) divided by its runs. After each block the files are rewritten;
 a rerun skips the blocks already there, so a killed run resumes; a different
 setup or config needs another ``--out``.
@@ -203,7 +203,11 @@ def _open_record(out: str, setup: dict, configs: dict, command: str) -> dict:
         record["configs"][name] = text
     if command not in record["commands"]:  # a resumed run lists its command once
         record["commands"].append(command)
-    record["machine"] = machine()
+    # Every machine that ran rows into the folder, in order (the same code can round differently on another):
+    here = machine()
+    machines = record.get("machines", [record["machine"]] if "machine" in record else [])
+    record["machines"] = machines + [here] * (here not in machines)
+    record["machine"] = here
     return record
 
 
@@ -352,7 +356,7 @@ def run(args, arms: dict[str, TrainConfig], title: str, default_out: str, comman
     ] + [f"Commits that produced the runs (`runs.csv`'s `commit`): {commits}."] + [
         f"{num_datasets} datasets x {runs} runs; {args.trajectories} trajectories of {env.horizon} steps per dataset; "
         f"{args.model_steps} model-learning steps, {args.ppo_updates} PPO updates; prealign={args.prealign}; "
-        f"random: {RANDOM_EPISODES} uniformly random-action episodes. Machine: {record['machine']}.",
+        f"random: {RANDOM_EPISODES} uniformly random-action episodes. Machines: {'; '.join(record['machines'])}.",
     ]
     with open(paths["table.md"], "w") as f:
         f.write(markdown(summary, title, notes))

@@ -135,7 +135,8 @@ def test_table3_script_writes_its_files_and_resumes(tmp_path, landmark):
     # Each row names the code that ran it; a resumed run lists its command once.
     assert {r["commit"] for r in runs} == {commit() or "unknown"}
     with open(os.path.join(out, "setup.json")) as f:
-        assert len(json.load(f)["commands"]) == 1
+        record = json.load(f)
+    assert len(record["commands"]) == 1 and record["machines"] == [record["machine"]]
     with pytest.raises(SystemExit, match="another --out"):
         table3.main(SHRUNK + ["--methods", "tsr", "--out", out, "--prealign"])
 
@@ -167,3 +168,16 @@ def test_ablation_script_reports_the_smoothed_fraction(tmp_path):
     assert len(steps) == 2 * 2 and all(0.0 <= float(r["smoothed_fraction"]) <= 1.0 for r in steps)
     table = _text(os.path.join(out, "fraction.md"))
     assert "| model-learning step | gated |" in table and "| 2 |" in table
+
+
+def test_the_fraction_table_keeps_every_arm_in_the_file(tmp_path):
+    # A run of one arm (``--arms gated``) rewrites fraction.md from steps.csv, which
+    # also holds an earlier run's ``smooth`` rows: both columns stay, TSR has none.
+    path = tmp_path / "steps.csv"
+    rows = [(arm, run, step, value) for arm, value in (("smooth", 1.0), ("gated", 0.5), ("tsr", 1.0))
+            for run in range(2) for step in range(3)]  # fmt: skip
+    path.write_text("dataset,run,method,step,smoothed_fraction\n"
+                    + "".join(f"0,{run},{arm},{step},{value}\n" for arm, run, step, value in rows))
+    table = ablation.fraction_table(str(path), every=2)
+    assert table.splitlines()[0] == "| model-learning step | smooth | gated |"
+    assert table.splitlines()[2:] == ["| 1 | 1.000 ± 0.000 | 0.500 ± 0.000 |", "| 3 | 1.000 ± 0.000 | 0.500 ± 0.000 |"]
