@@ -51,8 +51,9 @@ max of the returns over all runs, the normalized score (mean - random) /
 fraction and the wall seconds, plus a ``random`` row of 64 uniformly
 random-action episodes), ``table.md`` and
 ``setup.json`` (the setup, each method's config, the commands, the
-latest machine and every machine that ran rows into the folder). ``wall`` is a block's seconds (compilation included in a method's
-first block) divided by its runs. After each block the files are rewritten;
+latest machine and every machine that ran rows into the folder). ``wall``
+is a block's seconds (compilation included in a method's first block)
+divided by its runs. After each block the files are rewritten;
 a rerun skips the blocks already there, so a killed run resumes; a different
 setup or config needs another ``--out``.
 
