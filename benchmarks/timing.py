@@ -56,7 +56,7 @@ def _cpu() -> str:
 
 
 def machine() -> str:
-    """One line describing where the numbers came from.
+    """One line describing where the numbers came from, with the accelerator's name where there is one.
 
     XLA:CPU compiles for the host's instruction set, and the other packages'
     versions move rounding too, so both are part of it: the same code run in
@@ -65,7 +65,8 @@ def machine() -> str:
     device = jax.devices()[0]
     cpu = _cpu()
     versions = ", ".join(f"{name} {importlib.metadata.version(name)}" for name in _PACKAGES)
-    return (
+    line = (
         f"{platform.processor() or platform.machine()}{f' ({cpu})' if cpu else ''}, {os.cpu_count()} cores, "
         f"jax {jax.__version__} on {device.platform} ({versions})"
     )
+    return line if device.platform == "cpu" else f"{line}, {device.device_kind}"

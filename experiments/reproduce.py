@@ -70,7 +70,7 @@ import jax
 import numpy as np
 
 import envs
-from benchmarks.timing import machine as describe_machine
+from benchmarks.timing import machine
 from embrl_jax import cli, rollout
 from embrl_jax.cli import flags, plans, plots, runs
 from embrl_jax.stats import mean_interval, t_quantile
@@ -283,12 +283,6 @@ def _close_killed(directory: str, sessions: list[dict]) -> list[dict]:
             end = os.path.getmtime(metrics) if os.path.exists(metrics) else s["start"]
             s.update(seconds=max(0.0, end - s["start"]), killed=True)
     return sessions
-
-
-def machine() -> str:
-    """``benchmarks.timing.machine()``, with the accelerator's name where there is one."""
-    device = jax.devices()[0]
-    return describe_machine() if device.platform == "cpu" else f"{describe_machine()}, {device.device_kind}"
 
 
 def _done_steps(directory: str, seeds: int) -> int:

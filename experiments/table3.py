@@ -207,7 +207,9 @@ def _open_record(out: str, setup: dict, configs: dict, command: str) -> dict:
     # Every machine that ran rows into the folder, in order (the same code can round differently on another):
     here = machine()
     machines = record.get("machines", [record["machine"]] if "machine" in record else [])
-    record["machines"] = machines + [here] * (here not in machines)
+    if here not in machines:
+        machines.append(here)
+    record["machines"] = machines
     record["machine"] = here
     return record
 
