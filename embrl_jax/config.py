@@ -100,6 +100,7 @@ class EMConfig:
       weight_decay: AdamW decay of the dynamics network (MAP-EM); 0, the paper's maximum-likelihood EM.
       max_grad_norm: global-norm clip; 10 bounds the steps an early, poor posterior's residuals would give.
       hidden: hidden widths of the residual MLP; (64, 64) fits every task's dynamics.
+      angle_features: the learned networks see the task's angle coordinates as (sin, cos); off, the plain MLP.
       init_noise: initial Q_phi diagonal; 0.01, ten times the tasks' noise, so early E-steps follow the data.
       min_noise: floor on the learned Q_phi diagonal (variance); keeps the filter's noise from collapsing (§VIII).
       known_noise: fix Q_phi to the task's transition covariance (Fig. 1f); False learns it, as the paper does.
@@ -142,6 +143,7 @@ class EMConfig:
     weight_decay: float = 0.0
     max_grad_norm: float = 10.0
     hidden: tuple[int, ...] = (64, 64)
+    angle_features: bool = False
     init_noise: float = 0.01
     min_noise: float = 1e-6
     known_noise: bool = False
@@ -170,7 +172,7 @@ class EMConfig:
             ("resampling", RESAMPLING),
         ):
             checks.choice(f"EMConfig.{name}", getattr(self, name), allowed)
-        for name in ("known_noise", "gate_updates", "gate_smoothing"):
+        for name in ("known_noise", "gate_updates", "gate_smoothing", "angle_features"):
             checks.boolean(f"EMConfig.{name}", getattr(self, name))
         for name in ("num_particles", "num_smoothed", "em_iterations", "m_steps"):
             checks.positive_int(f"EMConfig.{name}", getattr(self, name))

@@ -108,7 +108,7 @@ def _dynamics_optimizer(config: EMConfig) -> optax.GradientTransformation:
     """Clipped Adam, with its own step size for the noise factor ``chol_raw``."""
 
     def labels(params: models.DynamicsParams) -> models.DynamicsParams:
-        return models.DynamicsParams(jax.tree.map(lambda _: "net", params.net), "noise")
+        return params.replace(net=jax.tree.map(lambda _: "net", params.net), chol_raw="noise")
 
     # A known noise gets zero updates: its Cholesky factor stays what em_init set.
     noise = optax.set_to_zero() if config.known_noise else optax.adam(config.noise_learning_rate)
@@ -118,7 +118,9 @@ def _dynamics_optimizer(config: EMConfig) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
 
 
-def em_init(key: jax.Array, env, config: EMConfig, state_dim: int | None = None) -> EMState:
+def em_init(
+    key: jax.Array, env, config: EMConfig, state_dim: int | None = None, angle_dims: tuple[int, ...] | None = None
+) -> EMState:
     """Initial model-learning state for a task.
 
     Args:
@@ -127,6 +129,10 @@ def em_init(key: jax.Array, env, config: EMConfig, state_dim: int | None = None)
       config: settings.
       state_dim: model state size; default ``env.state_dim`` (OR passes the
         observation size).
+      angle_dims: the model state's angle coordinates, which the network sees
+        as ``(sin, cos)`` under ``config.angle_features``; default the task's
+        ``angle_dims`` (OR passes its observations'). Ignored without
+        ``config.angle_features``.
 
     With ``config.known_noise`` the noise factor is the Cholesky factor of
     the task's ``transition_cov`` (``(state_dim, state_dim)``).
@@ -136,15 +142,27 @@ def em_init(key: jax.Array, env, config: EMConfig, state_dim: int | None = None)
     """
     key_dyn, key_rew = jax.random.split(key)
     dim = env.state_dim if state_dim is None else state_dim
-    dynamics = models.init_dynamics(key_dyn, dim, env.action_dim, config.hidden, config.init_noise)
+    angles = model_angle_dims(env, config, angle_dims)
+    dynamics = models.init_dynamics(key_dyn, dim, env.action_dim, config.hidden, config.init_noise, angles)
     if config.known_noise:
-        dynamics = dynamics._replace(chol_raw=_known_chol_raw(env, dim, dynamics.chol_raw.dtype))
+        dynamics = dynamics.replace(chol_raw=_known_chol_raw(env, dim, dynamics.chol_raw.dtype))
     reward = models.init_reward(key_rew, dim, env.action_dim, config.hidden)
     opt = _dynamics_optimizer(config)
     rew_opt = optax.adam(config.reward_learning_rate)
     return EMState(
         dynamics, opt.init(dynamics), reward, rew_opt.init(reward), jnp.zeros((), jnp.int32), jnp.ones((), dynamics.chol_raw.dtype)
     )
+
+
+def model_angle_dims(env, config: EMConfig, angle_dims: tuple[int, ...] | None = None) -> tuple[int, ...]:
+    """The coordinates a learned network embeds as ``(sin, cos)``: none unless ``config.angle_features``.
+
+    ``angle_dims`` overrides the task's state ``angle_dims`` (a model of the
+    observations passes the task's ``obs_angle_dims``).
+    """
+    if not config.angle_features:
+        return ()
+    return tuple(getattr(env, "angle_dims", ())) if angle_dims is None else tuple(angle_dims)
 
 
 def _known_chol_raw(env, dim: int, dtype) -> jax.Array:
@@ -169,7 +187,7 @@ def _project(params: models.DynamicsParams, config: EMConfig) -> models.Dynamics
 def _floored(params: models.DynamicsParams, min_noise: float) -> models.DynamicsParams:
     raw = params.chol_raw
     diag = jnp.maximum(jnp.diagonal(raw), 0.5 * jnp.log(min_noise))
-    return params._replace(chol_raw=jnp.tril(raw, -1) + jnp.diag(diag))
+    return params.replace(chol_raw=jnp.tril(raw, -1) + jnp.diag(diag))
 
 
 def filter_noise(params: models.DynamicsParams, config: EMConfig, step: jax.Array) -> jax.Array:

@@ -31,23 +31,54 @@ from typing import Any, Callable, NamedTuple, Sequence
 
 import distrax
 import flax.linen as nn
+from flax import struct
 import jax
 import jax.numpy as jnp
 
+from embrl_jax import checks
 from embrl_jax.ssm import GaussianSSM
 
 Params = Any  # a flax parameter pytree
 
 
+def check_angle_dims(angle_dims, dim: int, where: str = "angle_dims") -> tuple[int, ...]:
+    """``angle_dims`` as a sorted tuple of distinct ints in ``[0, dim)``; a clear error otherwise."""
+    dims = tuple(angle_dims)
+    if not all(checks.is_int(i) and 0 <= i < dim for i in dims) or len(set(dims)) != len(dims):
+        raise ValueError(f"{where} must be distinct ints in [0, {dim}), got {angle_dims!r}")
+    return tuple(sorted(int(i) for i in dims))
+
+
+def embed_angles(x: jax.Array, angle_dims: tuple[int, ...]) -> jax.Array:
+    """``x`` with each angle coordinate replaced by its ``(sin, cos)``: ``(..., D) -> (..., D + len(angle_dims))``.
+
+    The other coordinates keep their order and come first, then the sines,
+    then the cosines. A network of the embedding is ``2 pi``-periodic in each
+    angle, so an unwrapped angle far from the data (a pole that spun round)
+    looks like one near it. ``angle_dims = ()`` returns ``x`` itself.
+    """
+    if not angle_dims:
+        return x
+    angles = jnp.asarray(angle_dims)
+    rest = jnp.asarray([i for i in range(x.shape[-1]) if i not in angle_dims], dtype=jnp.int32)
+    theta = x[..., angles]
+    return jnp.concatenate([x[..., rest], jnp.sin(theta), jnp.cos(theta)], axis=-1)
+
+
 class ResidualMLP(nn.Module):
-    """``net(s, a)``: the predicted change of state; ``(D,), (A,) -> (D,)``."""
+    """``net(s, a)``: the predicted change of state; ``(D,), (A,) -> (D,)``.
+
+    ``angle_dims``: coordinates of ``s`` the network sees as ``(sin, cos)``
+    (``embed_angles``); ``()``, the default, feeds ``s`` as it is.
+    """
 
     state_dim: int
     hidden: Sequence[int] = (64, 64)
+    angle_dims: tuple[int, ...] = ()
 
     @nn.compact
     def __call__(self, state: jax.Array, action: jax.Array) -> jax.Array:
-        x = jnp.concatenate([state, action], axis=-1)
+        x = jnp.concatenate([embed_angles(state, self.angle_dims), action], axis=-1)
         for width in self.hidden:
             x = jnp.tanh(nn.Dense(width)(x))
         return nn.Dense(self.state_dim, kernel_init=nn.initializers.zeros)(x)
@@ -66,11 +97,18 @@ class RewardMLP(nn.Module):
         return nn.Dense(1)(x)[..., 0]
 
 
-class DynamicsParams(NamedTuple):
-    """Parameters of the learned transition."""
+class DynamicsParams(struct.PyTreeNode):
+    """Parameters of the learned transition (a pytree; ``angle_dims`` is static, not a leaf)."""
 
     net: Any  # flax variables of ResidualMLP
     chol_raw: jax.Array  # (D, D): strict lower part is L's, diagonal is log diag(L)
+    # The network's input coordinates embedded as (sin, cos) (``embed_angles``); part of the model's
+    # structure, like the hidden widths, so every function of the parameters builds the same network.
+    angle_dims: tuple[int, ...] = struct.field(pytree_node=False, default=())
+
+    def _replace(self, **changes) -> DynamicsParams:
+        """``replace``, under the name it had while these parameters were a ``NamedTuple``."""
+        return self.replace(**changes)
 
 
 def init_dynamics(
@@ -79,6 +117,7 @@ def init_dynamics(
     action_dim: int,
     hidden: Sequence[int] = (64, 64),
     init_noise: float = 0.1,
+    angle_dims: Sequence[int] = (),
 ) -> DynamicsParams:
     """Initial dynamics parameters: identity mean map, ``Q_phi = init_noise * I``.
 
@@ -88,15 +127,17 @@ def init_dynamics(
       action_dim: ``A``.
       hidden: hidden layer widths.
       init_noise: the initial ``Q_phi`` diagonal (a variance).
+      angle_dims: state coordinates the network sees as ``(sin, cos)``.
 
     Returns:
       ``DynamicsParams``.
     """
     if init_noise <= 0:
         raise ValueError(f"init_noise must be positive, got {init_noise}")
-    net = ResidualMLP(state_dim, tuple(hidden)).init(key, jnp.zeros(state_dim), jnp.zeros(action_dim))
+    angle_dims = check_angle_dims(angle_dims, state_dim)
+    net = ResidualMLP(state_dim, tuple(hidden), angle_dims).init(key, jnp.zeros(state_dim), jnp.zeros(action_dim))
     chol_raw = 0.5 * jnp.log(init_noise) * jnp.eye(state_dim)
-    return DynamicsParams(net, chol_raw)
+    return DynamicsParams(net, chol_raw, angle_dims)
 
 
 def noise_chol(params: DynamicsParams) -> jax.Array:
@@ -120,7 +161,7 @@ def _hidden_widths(variables) -> tuple[int, ...]:
 def transition_fn(params: DynamicsParams) -> Callable:
     """The mean map ``f_phi(s, a) = s + net_phi(s, a)``; ``(D,), (A,) -> (D,)``."""
     state_dim = params.chol_raw.shape[-1]
-    module = ResidualMLP(state_dim, _hidden_widths(params.net))
+    module = ResidualMLP(state_dim, _hidden_widths(params.net), params.angle_dims)
 
     def f(state, action):
         return state + module.apply(params.net, state, action)
@@ -197,14 +238,17 @@ class RecurrentObservationModel(nn.Module):
     obs_dim: int
     cell_size: int = 64
     hidden: Sequence[int] = (64, 64)
+    angle_dims: tuple[int, ...] = ()  # coordinates of o fed to the LSTM and the head as (sin, cos)
 
     def setup(self):
         self.cell = nn.OptimizedLSTMCell(self.cell_size)
-        self.head = ResidualMLP(self.obs_dim, tuple(self.hidden))
+        # The head's input is [h_t, o_t]: o's angles sit after the cell_size entries of h.
+        self.head = ResidualMLP(self.obs_dim, tuple(self.hidden), tuple(self.cell_size + i for i in self.angle_dims))
 
     def update(self, carry: LSTMCarry, action: jax.Array, observation: jax.Array) -> LSTMCarry:
         """``carry_t`` from ``carry_{t-1}``, ``a_{t-1} (A,)`` and ``o_t (O,)``."""
-        (cell, hidden), _ = self.cell((carry.cell, carry.hidden), jnp.concatenate([action, observation], axis=-1))
+        inputs = jnp.concatenate([action, embed_angles(observation, self.angle_dims)], axis=-1)
+        (cell, hidden), _ = self.cell((carry.cell, carry.hidden), inputs)
         return LSTMCarry(cell, hidden)
 
     def predict(self, carry: LSTMCarry, observation: jax.Array, action: jax.Array) -> jax.Array:
@@ -234,6 +278,7 @@ def init_recurrent_observation(
     cell_size: int = 64,
     hidden: Sequence[int] = (64, 64),
     init_noise: float = 0.1,
+    angle_dims: Sequence[int] = (),
 ) -> DynamicsParams:
     """Initial ROR model parameters: identity mean map, prediction noise ``init_noise * I``.
 
@@ -250,6 +295,7 @@ def init_recurrent_observation(
       cell_size: LSTM units ``H``.
       hidden: hidden widths of the observation head.
       init_noise: the initial prediction noise variance.
+      angle_dims: observation coordinates the LSTM and the head see as ``(sin, cos)``.
 
     Returns:
       ``DynamicsParams``.
@@ -258,10 +304,11 @@ def init_recurrent_observation(
         raise ValueError(f"init_noise must be positive, got {init_noise}")
     if not isinstance(cell_size, int) or cell_size <= 0:
         raise ValueError(f"cell_size must be a positive int, got {cell_size!r}")
-    module = RecurrentObservationModel(obs_dim, cell_size, tuple(hidden))
+    angle_dims = check_angle_dims(angle_dims, obs_dim)
+    module = RecurrentObservationModel(obs_dim, cell_size, tuple(hidden), angle_dims)
     zero = LSTMCarry(jnp.zeros(cell_size), jnp.zeros(cell_size))
     net = module.init(key, zero, jnp.zeros(obs_dim), jnp.zeros(action_dim))
-    return DynamicsParams(net, 0.5 * jnp.log(init_noise) * jnp.eye(obs_dim))
+    return DynamicsParams(net, 0.5 * jnp.log(init_noise) * jnp.eye(obs_dim), angle_dims)
 
 
 def recurrent_observation_fns(params: DynamicsParams) -> RecurrentObservationFns:
@@ -269,11 +316,11 @@ def recurrent_observation_fns(params: DynamicsParams) -> RecurrentObservationFns
     layers = params.net["params"]
     cell_size = int(layers["cell"]["hi"]["kernel"].shape[-1])
     module = RecurrentObservationModel(
-        params.chol_raw.shape[-1], cell_size, _hidden_widths({"params": layers["head"]})
+        params.chol_raw.shape[-1], cell_size, _hidden_widths({"params": layers["head"]}), params.angle_dims
     )
     dtype = jnp.result_type(params.chol_raw)
     obs_dim = params.chol_raw.shape[-1]
-    action_dim = int(layers["cell"]["ii"]["kernel"].shape[0]) - obs_dim
+    action_dim = int(layers["cell"]["ii"]["kernel"].shape[0]) - obs_dim - len(params.angle_dims)
 
     def update(carry, action, observation):
         return module.apply(params.net, carry, action, observation, method=RecurrentObservationModel.update)

@@ -101,6 +101,10 @@ class GaussianTask:
     obs_dim: ClassVar[int]
     action_dim: ClassVar[int]
     reward_known: ClassVar[bool] = True
+    # The state coordinates that are (unwrapped) angles, and the observation coordinates that are an angle
+    # plus noise: the learned networks see them as (sin, cos) under EMConfig.angle_features.
+    angle_dims: ClassVar[tuple[int, ...]] = ()
+    obs_angle_dims: ClassVar[tuple[int, ...]] = ()
     observation_log_prob: ClassVar[None] = None
     # A task whose reward depends only on observed coordinates defines
     # observation_reward(o, a, o') -> (); the observation-space baselines then

@@ -58,6 +58,8 @@ class DiffDrive(GaussianTask):
     state_dim: ClassVar[int] = 3
     obs_dim: ClassVar[int] = 3
     action_dim: ClassVar[int] = 2
+    angle_dims: ClassVar[tuple[int, ...]] = (2,)
+    obs_angle_dims: ClassVar[tuple[int, ...]] = (2,)
     _positive: ClassVar[tuple[str, ...]] = ("dt", "max_wheel_speed", "wheel_base", "obs_noise")
     _nonnegative: ClassVar[tuple[str, ...]] = ("init_std", "ctrl_cost", "transition_noise")
     _vectors: ClassVar[dict[str, int]] = {"goal": 2}

@@ -132,6 +132,7 @@ class LandmarkNav(GaussianTask):
     state_dim: ClassVar[int] = 3
     obs_dim: ClassVar[int] = 16
     action_dim: ClassVar[int] = 3
+    angle_dims: ClassVar[tuple[int, ...]] = (2,)
     _positive: ClassVar[tuple[str, ...]] = (
         "dt",
         "max_forward",

@@ -66,6 +66,7 @@ class LidarNav(GaussianTask):
     state_dim: ClassVar[int] = 3
     obs_dim: ClassVar[int] = 16
     action_dim: ClassVar[int] = 2
+    angle_dims: ClassVar[tuple[int, ...]] = (2,)
     reward_known: ClassVar[bool] = False
     _positive: ClassVar[tuple[str, ...]] = (
         "dt",

@@ -61,6 +61,7 @@ class NonlinearNav(GaussianTask):
     state_dim: ClassVar[int] = 3
     obs_dim: ClassVar[int] = 3
     action_dim: ClassVar[int] = 2
+    angle_dims: ClassVar[tuple[int, ...]] = (2,)
     _positive: ClassVar[tuple[str, ...]] = ("dt", "max_speed", "max_turn", "obs_noise")
     _nonnegative: ClassVar[tuple[str, ...]] = (
         "traction",

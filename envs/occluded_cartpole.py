@@ -68,6 +68,8 @@ class OccludedCartpole(GaussianTask):
     state_dim: ClassVar[int] = 4
     obs_dim: ClassVar[int] = 2
     action_dim: ClassVar[int] = 1
+    angle_dims: ClassVar[tuple[int, ...]] = (1,)
+    obs_angle_dims: ClassVar[tuple[int, ...]] = (1,)
     _positive: ClassVar[tuple[str, ...]] = (
         "dt",
         "cart_mass",

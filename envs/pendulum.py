@@ -63,6 +63,8 @@ class Pendulum(GaussianTask):
     state_dim: ClassVar[int] = 2
     obs_dim: ClassVar[int] = 2
     action_dim: ClassVar[int] = 1
+    angle_dims: ClassVar[tuple[int, ...]] = (0,)
+    obs_angle_dims: ClassVar[tuple[int, ...]] = (0,)
     _positive: ClassVar[tuple[str, ...]] = ("dt", "gravity", "mass", "length", "max_torque", "obs_noise")
     _nonnegative: ClassVar[tuple[str, ...]] = ("damping", "ctrl_cost", "init_std", "transition_noise")
     _counts: ClassVar[tuple[str, ...]] = ("horizon", "substeps")

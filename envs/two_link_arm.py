@@ -69,6 +69,8 @@ class TwoLinkArm(GaussianTask):
     state_dim: ClassVar[int] = 4
     obs_dim: ClassVar[int] = 2
     action_dim: ClassVar[int] = 2
+    angle_dims: ClassVar[tuple[int, ...]] = (0, 1)
+    obs_angle_dims: ClassVar[tuple[int, ...]] = (0, 1)
     _positive: ClassVar[tuple[str, ...]] = (
         "dt",
         "mass1",

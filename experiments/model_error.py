@@ -1,7 +1,7 @@
 """How good a model each learner gets from random-action data, step by step.
 
     python -m experiments.model_error [--env diff_drive] [--method ek-embrl] [--steps 40]
-        [--trajectories 32] [--batch 16] [--weight-decay 3] [--every 5]
+        [--trajectories 32] [--batch 16] [--weight-decay 3] [--every 5] [--angle-features]
 
 Samples ``--trajectories`` random-action training trajectories (seed 0) and
 as many held-out ones (seed 99), runs ``--steps`` model-learning steps on
@@ -105,6 +105,7 @@ def main():
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--weight-decay", type=float, default=3.0)
     parser.add_argument("--every", type=positive_int, default=5)
+    parser.add_argument("--angle-features", action="store_true", help="EMConfig.angle_features: angles as (sin, cos)")
     args = parser.parse_args()
     if args.weight_decay < 0:
         parser.error(f"--weight-decay must be >= 0, got {args.weight_decay}")
@@ -117,13 +118,15 @@ def main():
     if args.method == "or" and env.obs_dim != env.state_dim:
         parser.error(f"--method or needs observations the size of the state; {args.env}'s are not")
     estimator = "pf" if args.method == "p-embrl" else "ekf"
-    config = em.EMConfig(estimator=estimator, gate_tolerance=1.0, weight_decay=args.weight_decay)
+    config = em.EMConfig(estimator=estimator, gate_tolerance=1.0, weight_decay=args.weight_decay,
+                         angle_features=args.angle_features)
     if args.method == "oracle":
         config = dataclasses.replace(config, prior_steps=10**9, em_iterations=1, m_steps=60)
     train, test = sample(env, args.trajectories, 0), sample(env, args.trajectories, 99)
     clean = jax.vmap(jax.vmap(env.true_ssm().transition_fn))(test.states[:, :-1], test.actions)
     state, errors, q_diag = learn(env, args.method, config, train, test, clean, args.steps, args.batch)
-    print(f"{args.method} on {args.env}: {args.trajectories} trajectories, batches of {args.batch}, weight decay {args.weight_decay}")
+    print(f"{args.method} on {args.env}: {args.trajectories} trajectories, batches of {args.batch}, "
+          f"weight decay {args.weight_decay}, angle features {args.angle_features}")
     for step in range(args.every, args.steps + 1, args.every):
         print(f"step {step:4d}  held-out one-step error {errors[step - 1]:.2e}")
     print("learned Q_phi diagonal", np.array2string(q_diag[-1], precision=5))

@@ -87,8 +87,8 @@ class Panel(typing.NamedTuple):
     task: str
     title: str
     methods: tuple[str, ...]
-    # {FIELD: value} for every method of the panel. None of the panels sets one: TrainConfig's defaults
-    # (our choices) hold for every task alike.
+    # {FIELD: value} for every method of the panel alike (a per-task setting all methods share). Only
+    # Fig. 1f sets one; elsewhere TrainConfig's defaults (our choices) hold for every task alike.
     settings: dict = {}
     # {method: {FIELD: value}}: only where the paper's setup differs between methods (Fig. 1f).
     method_settings: dict = {}
@@ -108,6 +108,11 @@ PANELS: dict[str, Panel] = {
         "occluded_cartpole",
         "(f) occluded cart-pole, known Q",
         ("tsr", "ek-embrl", "ek-embrl-1", "ek-embrl-2", "po-1", "po-2", "or", "ror"),
+        # Every learned network sees the pole angle as (sin, cos): the cart-pole's data spin the pole round
+        # (theta over +-10 rad), and a plain MLP of the unwrapped angle cannot fit the dynamics there
+        # (TSR's one-step error on random-action data 0.12 against 0.006 with the embedding; with the
+        # learned noise, TSR's final return -25.8 against 62; experiments/README.md).
+        settings={"em.angle_features": True},
         method_settings={
             # The paper's Fig. 1f: TSR's policy runs through an EKF, and the transition noise is known, which
             # concerns the methods that learn a model of the hidden state. PO-1/2 use their prior model's noise;

@@ -155,11 +155,12 @@ def observation_regression(env, em_config: em.EMConfig) -> base.ModelLearner:
     encode, dim = observation_encoding(env)
     inputs_of = (lambda batch: batch.observations) if flat else (lambda batch: encode_batch(encode, batch.observations))
     is_state = env.obs_dim == env.state_dim
+    obs_angles = getattr(env, "obs_angle_dims", ()) if flat else ()  # an encoded detection set has no angles
     known = observation_reward(env)
     learn_reward = known is None
     reward = base.state_reward(known)
     return base.ModelLearner(
-        init=lambda key: em.em_init(key, env, em_config, state_dim=dim),
+        init=lambda key: em.em_init(key, env, em_config, state_dim=dim, angle_dims=obs_angles),
         step=_step(em_config, learn_reward, inputs_of),
         reward=reward,
         mdp=base.gaussian_mdp(env, observation_parts(env), reward),
