@@ -110,8 +110,8 @@ PANELS: dict[str, Panel] = {
         ("tsr", "ek-embrl", "ek-embrl-1", "ek-embrl-2", "po-1", "po-2", "or", "ror"),
         # Every learned network sees the pole angle as (sin, cos): the cart-pole's data spin the pole round
         # (theta over +-10 rad), and a plain MLP of the unwrapped angle cannot fit the dynamics there
-        # (TSR's one-step error on random-action data 0.12 against 0.006 with the embedding; with the
-        # learned noise, TSR's final return -25.8 against 62; experiments/README.md).
+        # (TSR's one-step error on random-action data after 50 model-learning steps: 0.116, and 0.0030
+        # with the embedding; experiments/README.md, "Angle features").
         settings={"em.angle_features": True},
         method_settings={
             # The paper's Fig. 1f: TSR's policy runs through an EKF, and the transition noise is known, which

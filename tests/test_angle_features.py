@@ -111,10 +111,11 @@ def test_angle_dims_survive_vmap_the_optimizer_and_a_checkpoint(tmp_path):
 def test_tsr_fits_the_cartpole_with_angle_features_and_not_without():
     """TSR's model on random-action cart-pole data, where the pole spins round (theta over +-10 rad).
 
-    Measured (``experiments.model_error``'s data, 3000 Adam steps, 64 x 64
-    units, weight decay 3): one-step error 0.12 without the embedding, 0.006
-    with it. Here at a tenth of the budget, 32 x 32 units and no weight decay,
-    where it measured 0.119 against 0.018.
+    Measured (``python -m experiments.model_error --env occluded_cartpole
+    --method tsr --steps 50``, with and without ``--angle-features``: 3000
+    Adam steps, 64 x 64 units, weight decay 3): one-step error 0.116 without
+    the embedding, 0.0030 with it. Here at a tenth of the budget, 32 x 32
+    units and no weight decay, where it measured 0.119 against 0.018.
     """
     train = random_rollouts(CARTPOLE, jax.random.key(0), 32)
     test = random_rollouts(CARTPOLE, jax.random.key(99), 16)
