@@ -70,6 +70,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import sys
 import time
 
@@ -189,6 +190,31 @@ def _write_json(path: str, data: dict) -> None:
     os.replace(path + ".tmp", path)
 
 
+def config_text(config, stored: str) -> str:
+    """``repr(config)`` without the fields that ``stored``, an earlier version's repr, does not name and that
+    hold their default (a field added since, at its default, leaves an earlier run's config what it was).
+
+    Nested dataclasses are treated alike; any other difference still shows.
+    """
+    if not dataclasses.is_dataclass(config):
+        return repr(config)
+    parts = []
+    for field in dataclasses.fields(config):
+        if not field.repr:
+            continue
+        value = getattr(config, field.name)
+        if field.default is not dataclasses.MISSING:
+            default = field.default
+        elif field.default_factory is not dataclasses.MISSING:
+            default = field.default_factory()
+        else:
+            default = dataclasses.MISSING
+        if value == default and not re.search(rf"\b{field.name}=", stored):
+            continue
+        parts.append(f"{field.name}={config_text(value, stored)}")
+    return f"{type(config).__qualname__}({', '.join(parts)})"
+
+
 def _open_record(out: str, setup: dict, configs: dict, command: str) -> dict:
     """``setup.json``'s record with this command added; exits when the folder holds another setup or config."""
     path = os.path.join(out, "setup.json")
@@ -198,10 +224,11 @@ def _open_record(out: str, setup: dict, configs: dict, command: str) -> dict:
             record = json.load(f)
         if record["setup"] != setup:
             raise SystemExit(f"{path} holds results for {record['setup']}, not {setup}: pass another --out")
-    for name, text in configs.items():
-        if record["configs"].get(name, text) != text:
+    for name, config in configs.items():
+        stored = record["configs"].get(name)
+        if stored is not None and stored != config_text(config, stored):
             raise SystemExit(f"{path} holds {name!r} with another config: pass another --out")
-        record["configs"][name] = text
+        record["configs"][name] = repr(config)
     if command not in record["commands"]:  # a resumed run lists its command once
         record["commands"].append(command)
     # Every machine that ran rows into the folder, in order (the same code can round differently on another):
@@ -321,7 +348,7 @@ def run(args, arms: dict[str, TrainConfig], title: str, default_out: str, comman
     out = args.out or default_out
     os.makedirs(out, exist_ok=True)
     code = commit()  # before this run writes into the folder (a committed results folder would read as -dirty)
-    record = _open_record(out, _setup(args, runs), {n: repr(c) for n, c in arms.items()}, command)
+    record = _open_record(out, _setup(args, runs), arms, command)
     _write_json(os.path.join(out, "setup.json"), record)
     env = envs.make(TASK) if args.horizon is None else envs.make(TASK, horizon=args.horizon)
     learn_env = aligned(env) if args.prealign else env
