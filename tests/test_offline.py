@@ -181,3 +181,17 @@ def test_the_fraction_table_keeps_every_arm_in_the_file(tmp_path):
     table = ablation.fraction_table(str(path), every=2)
     assert table.splitlines()[0] == "| model-learning step | smooth | gated |"
     assert table.splitlines()[2:] == ["| 1 | 1.000 ± 0.000 | 0.500 ± 0.000 |", "| 3 | 1.000 ± 0.000 | 0.500 ± 0.000 |"]
+
+
+def test_a_config_field_added_since_a_run_at_its_default_resumes_it():
+    """A folder's configs are reprs of the version that ran them: a new field at its default matches them."""
+    from embrl_jax.train import TrainConfig
+
+    config = TrainConfig(method="p-embrl")
+    earlier = repr(config).replace("angle_features=False, ", "")  # the repr before EMConfig had the field
+    assert earlier != repr(config)
+    assert table3.config_text(config, earlier) == earlier
+    assert table3.config_text(config, repr(config)) == repr(config)
+    for changed in (dataclasses.replace(config, em=dataclasses.replace(config.em, angle_features=True)),
+                    dataclasses.replace(config, batch_size=8)):  # fmt: skip
+        assert table3.config_text(changed, earlier) != earlier
