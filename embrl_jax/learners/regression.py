@@ -73,6 +73,12 @@ def observation_encoding(env) -> tuple[Callable[[jax.Array], jax.Array], int]:
     return env.encode_observation, int(env.encoded_obs_dim)
 
 
+def observation_angle_dims(env) -> tuple[int, ...]:
+    """The observation coordinates that are angles: the task's ``obs_angle_dims`` for flat observations, none
+    for an encoded detection set."""
+    return tuple(getattr(env, "obs_angle_dims", ())) if obs_shape(env) == (env.obs_dim,) else ()
+
+
 def encode_batch(encode: Callable[[jax.Array], jax.Array], observations: jax.Array) -> jax.Array:
     """``encode`` on every observation of a ``(B, T+1, *obs_shape)`` batch; ``(B, T+1, F)``."""
     return jax.vmap(jax.vmap(encode))(observations)
@@ -155,12 +161,11 @@ def observation_regression(env, em_config: em.EMConfig) -> base.ModelLearner:
     encode, dim = observation_encoding(env)
     inputs_of = (lambda batch: batch.observations) if flat else (lambda batch: encode_batch(encode, batch.observations))
     is_state = env.obs_dim == env.state_dim
-    obs_angles = getattr(env, "obs_angle_dims", ()) if flat else ()  # an encoded detection set has no angles
     known = observation_reward(env)
     learn_reward = known is None
     reward = base.state_reward(known)
     return base.ModelLearner(
-        init=lambda key: em.em_init(key, env, em_config, state_dim=dim, angle_dims=obs_angles),
+        init=lambda key: em.em_init(key, env, em_config, state_dim=dim, angle_dims=observation_angle_dims(env)),
         step=_step(em_config, learn_reward, inputs_of),
         reward=reward,
         mdp=base.gaussian_mdp(env, observation_parts(env), reward),

@@ -301,7 +301,6 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
     """
     encode, obs_dim = regression.observation_encoding(env)
     flat = obs_shape(env) == (env.obs_dim,)
-    obs_angles = getattr(env, "obs_angle_dims", ()) if flat else ()  # an encoded detection set has no angles
     parts = regression.observation_parts(env)
     fill = parts.init_mean
     known = regression.observation_reward(env)
@@ -318,7 +317,7 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
         key_model, key_reward = jax.random.split(key)
         params = models.init_recurrent_observation(
             key_model, obs_dim, env.action_dim, cell_size, em_config.hidden, em_config.init_noise,
-            em.model_angle_dims(env, em_config, obs_angles),
+            em.model_angle_dims(env, em_config, regression.observation_angle_dims(env)),
         )
         reward = models.init_reward(key_reward, policy_dim, env.action_dim, em_config.hidden)
         opt = em._dynamics_optimizer(_optimizer_config(em_config))
