@@ -276,16 +276,12 @@ class PPOConfig:
         return self.batch_size * self.num_updates
 
 
-TRAIN_EM = EMConfig(gate_tolerance=1.0, weight_decay=3.0, m_step_samples=8)
-"""``TrainConfig().em``: ``EMConfig()`` with three changes for training runs, the same for every method.
+TRAIN_EM = EMConfig(gate_tolerance=1.0, m_step_samples=8)
+"""``TrainConfig().em``: ``EMConfig()`` with two changes for training runs, the same for every method.
 
 - ``gate_tolerance=1.0`` nat per trajectory: Adam's steps oscillate by about
   that much near a fit, and a strict gate rejects them and stalls learning
   (§V-B suggests such a tolerance);
-- ``weight_decay=3.0`` on the dynamics network (every method, so the model
-  class and optimizer stay the same): without it EK-EMBRL on diff_drive
-  overfits the smoothed states and 2 of 5 seeds never left the random
-  policy's return (``experiments/README.md``);
 - ``m_step_samples=8``: each particle M-step's gradient and gate use 8 of
   the 32 smoothed trajectories per batch trajectory (a fresh draw per update,
   both Q values of the gate on the same draw). On pendulum it made a P-EMBRL
@@ -293,6 +289,18 @@ TRAIN_EM = EMConfig(gate_tolerance=1.0, weight_decay=3.0, m_step_samples=8)
   (0.0415 ± 0.0070 against 0.0405 ± 0.0061 with all 32, 3 seeds;
   ``python -m experiments.m_step_samples``). EK-EMBRL's closed-form Q and
   the regression learners are unaffected.
+
+No weight decay (``weight_decay=0``, the paper's maximum-likelihood
+M-step). A decay of 3 on the dynamics network was the default until every
+Fig. 1 panel had run both ways (5 seeds each): the decay helped EK-EMBRL on
+nonlinear_nav and diff_drive (on diff_drive 3 of 5 seeds reached TSR's
+return with it, 1 without) and ROR on pendulum to lidar_nav, but not
+P-EMBRL, whose final returns without it were level on pendulum and higher
+on the four other panels, and with it P-EMBRL's claim of the paper (at
+least 0.8 of TSR, above OR and ROR) held on 2 of its 4 tasks instead of 4;
+on the occluded cart-pole it broke TSR with the known Q. No value favours
+every method, so the paper's recipe is the default and ``weight_decay=3``
+an option (``experiments/README.md``, "Weight decay").
 """
 
 TRAIN_PPO = PPOConfig(num_updates=20)

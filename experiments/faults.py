@@ -1,9 +1,11 @@
 """Learning through a glitching sensor: the training loop with and without the outlier gate (issue 18).
 
     python -m experiments.faults [--env pendulum] [--methods ek-embrl,p-embrl] [--seeds 5]
-        [--glitch-rate 0.02] [--threshold 25] [--out results/faults]
+        [--glitch-rate 0.02] [--threshold 25] [--set FIELD=VALUE]... [--out results/faults]
 
 For each method, four runs of ``make_train`` with ``TrainConfig``'s defaults
+(changed for every run by ``--set``, as in ``experiments.compare``; the
+settings are part of the setup, so they need an ``--out`` of their own)
 (all seeds in one ``jax.vmap``, the same keys in every run): the clean task
 and the task with a glitching sensor (``glitching``: each reading is
 replaced by ``GLITCH_VALUE`` in every entry with probability
@@ -32,8 +34,8 @@ import numpy as np
 import envs
 from benchmarks.timing import machine
 from embrl_jax.cli.plots import Curve, draw_curves
-from embrl_jax.train import TrainConfig, make_train
-from experiments.compare import _read, _write, interval
+from embrl_jax.train import make_train
+from experiments.compare import _config, _overrides, _read, _write, interval
 
 GLITCH_VALUE = 100.0  # far outside every task's observation range: a stuck or overflowing sensor
 
@@ -71,13 +73,21 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--glitch-rate", type=float, default=0.02)
     parser.add_argument("--threshold", type=float, default=25.0)
-    parser.add_argument("--out", default=os.path.join("results", "faults"))
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a TrainConfig setting for every run (repeatable), e.g. em.weight_decay=3")
+    parser.add_argument("--out", default=None, help="results folder (default results/faults)")
     args = parser.parse_args(argv)
+    overrides = _overrides(args.set)
+    if overrides and not args.out:
+        raise SystemExit("--set changes the setup: pass an --out for its results")
     if args.seeds < 1 or not 0.0 < args.glitch_rate < 1.0 or not args.threshold > 0.0:
         raise SystemExit("--seeds must be positive, --glitch-rate in (0, 1) and --threshold > 0")
-    path = os.path.join(args.out, "runs.json")
+    out = args.out or os.path.join("results", "faults")
+    path = os.path.join(out, "runs.json")
     setup = {"env": args.env, "seeds": args.seeds, "glitch_rate": args.glitch_rate, "threshold": args.threshold,
              "glitch_value": GLITCH_VALUE}
+    if overrides:
+        setup["settings"] = sorted(args.set)
     previous = _read(path, setup)
     command = "python -m experiments.faults " + " ".join(argv if argv is not None else sys.argv[1:])
     record = {"setup": setup, "commands": [*previous.get("commands", []), command], "machine": machine()}
@@ -92,7 +102,7 @@ def main(argv=None) -> int:
             if name in results:
                 print(f"{name}: kept", flush=True)
                 continue
-            config = TrainConfig(method=method)
+            config = _config(method, overrides, None)
             threshold = args.threshold if gate else None
             config = dataclasses.replace(config, em=dataclasses.replace(config.em, outlier_threshold=threshold))
             start = time.perf_counter()
@@ -107,7 +117,7 @@ def main(argv=None) -> int:
             }
             print(name, f"final {interval(returns[:, -1])}", flush=True)
             _write(path, {**record, "results": results})
-    write_summary(args.out, setup, record, results, methods)
+    write_summary(out, setup, record, results, methods)
     return 0
 
 
