@@ -1,7 +1,7 @@
 """§VII-D ablation: P-EMBRL that always smooths against ELBO-gated smoothing, on Table 3's landmark setting.
 
     python -m experiments.ablation [--arms smooth,gated,tsr] [--datasets 5] [--runs 5] [--seeds N]
-        [--model-steps 50] [--ppo-updates 200] [--out results/ablation]
+        [--model-steps 50] [--ppo-updates 200] [--set FIELD=VALUE]... [--out results/ablation]
 
 The datasets, runs, budget and evaluation are ``experiments.table3``'s (the
 same flags, the same keys, so dataset ``d`` is Table 3's dataset ``d``); the
@@ -27,7 +27,10 @@ chose the smoother over the filter, averaged over the steps in which it
 chose (``smoothed_fraction`` in ``runs.csv`` and ``summary.csv``; 1 for
 ``smooth`` by construction), and per model-learning step in ``steps.csv``
 and ``fraction.md`` (mean over runs, every 5 steps). Output files and
-resuming are as in ``experiments.table3``; default ``--out results/ablation``.
+resuming are as in ``experiments.table3``, and so is ``--set`` (the arm's
+own ``EMConfig`` change applies on top); default ``--out results/ablation``,
+whose datasets 0-2 ran with the former weight decay of 3 (resume them with
+``--set em.weight_decay=3 --out results/ablation``).
 """
 
 from __future__ import annotations

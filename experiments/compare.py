@@ -33,10 +33,10 @@ import numpy as np
 
 import envs
 from benchmarks.timing import machine
-from embrl_jax.cli import flags
 from embrl_jax.stats import mean_interval
 from embrl_jax.rollout import random_return
 from embrl_jax.train import TrainConfig, make_train
+from experiments import parse_settings, with_settings
 
 
 def interval(values):
@@ -63,28 +63,9 @@ def _write(path: str, data: dict) -> None:
     os.replace(path + ".tmp", path)
 
 
-def _overrides(pairs: list[str]) -> dict:
-    """``["em.m_step_samples=8", ...]`` -> ``{"em": {"m_step_samples": 8}, ...}``, typed by the fields' annotations."""
-    hints = {".".join(s.path): s.hint for s in flags.settings()}
-    out: dict = {}
-    for pair in pairs:
-        name, sep, text = pair.partition("=")
-        if not sep or name not in hints:
-            raise SystemExit(f"--set {pair!r}: expected FIELD=VALUE with a TrainConfig field such as em.m_step_samples")
-        head, _, tail = name.rpartition(".")
-        value = flags.parse_value(text, hints[name])
-        if head:
-            out.setdefault(head, {})[tail] = value
-        else:
-            out[tail] = value
-    return out
-
-
 def _config(method: str, overrides: dict, outer_steps: int | None) -> TrainConfig:
-    config = TrainConfig(method=method)
-    nested = {k: dataclasses.replace(getattr(config, k), **v) for k, v in overrides.items() if isinstance(v, dict)}
-    flat = {k: v for k, v in overrides.items() if not isinstance(v, dict)}
-    config = dataclasses.replace(config, **flat, **nested)
+    """``TrainConfig(method=method)`` with the ``--set`` settings (``experiments.parse_settings``) and outer steps."""
+    config = with_settings(TrainConfig(method=method), overrides)
     return dataclasses.replace(config, num_outer_steps=outer_steps) if outer_steps else config
 
 
@@ -98,7 +79,7 @@ def main():
                         help="a TrainConfig setting for every method (repeatable), e.g. em.m_step_samples=8")
     parser.add_argument("--out", default=None, help="JSON file (default results/compare/<env>.json)")
     args = parser.parse_args()
-    overrides = _overrides(args.set)
+    overrides = parse_settings(args.set)
     if overrides and not args.out:
         raise SystemExit("--set changes the setup: pass an --out for its results")
     out = args.out or os.path.join("results", "compare", f"{args.env}.json")

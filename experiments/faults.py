@@ -35,7 +35,8 @@ import envs
 from benchmarks.timing import machine
 from embrl_jax.cli.plots import Curve, draw_curves
 from embrl_jax.train import make_train
-from experiments.compare import _config, _overrides, _read, _write, interval
+from experiments import parse_settings
+from experiments.compare import _config, _read, _write, interval
 
 GLITCH_VALUE = 100.0  # far outside every task's observation range: a stuck or overflowing sensor
 
@@ -77,7 +78,7 @@ def main(argv=None) -> int:
                         help="a TrainConfig setting for every run (repeatable), e.g. em.weight_decay=3")
     parser.add_argument("--out", default=None, help="results folder (default results/faults)")
     args = parser.parse_args(argv)
-    overrides = _overrides(args.set)
+    overrides = parse_settings(args.set)
     if overrides and not args.out:
         raise SystemExit("--set changes the setup: pass an --out for its results")
     if args.seeds < 1 or not 0.0 < args.glitch_rate < 1.0 or not args.threshold > 0.0:

@@ -75,7 +75,7 @@ from embrl_jax import cli, rollout
 from embrl_jax.cli import flags, plans, plots, runs
 from embrl_jax.stats import mean_interval, t_quantile
 from embrl_jax.train import TrainConfig
-from experiments import commit
+from experiments import commit, parse_settings, with_settings
 
 SEEDS = 5  # the issue's minimum on a 2-core CPU; the paper runs 30 (--seeds 30, for a GPU)
 RANDOM_KEY, RANDOM_EPISODES = 123, 64  # as experiments.compare
@@ -171,24 +171,6 @@ def normalized_score(values, tsr, random: float) -> tuple[float, float, float]:
 # ---------------------------------------------------------------- settings
 
 
-def _hints() -> dict:
-    return {".".join(s.path): s.hint for s in flags.settings()}
-
-
-def parse_settings(pairs: list[str]) -> dict:
-    """``["em.m_step_samples=8", ...]`` -> ``{"em.m_step_samples": 8}``, typed by the fields' annotations."""
-    hints, out = _hints(), {}
-    for pair in pairs:
-        name, sep, text = pair.partition("=")
-        if not sep or name not in hints or name in ("method", "em.estimator"):
-            raise SystemExit(f"--set {pair!r}: expected FIELD=VALUE with a TrainConfig field such as em.m_step_samples")
-        try:
-            out[name] = flags.parse_value(text, hints[name])
-        except ValueError as err:
-            raise SystemExit(f"--set {pair!r}: {err}") from None
-    return out
-
-
 def parse_env_args(task: str, pairs: list[str]) -> dict:
     """``["horizon=10"]`` -> ``{"horizon": 10}``, typed by the task's annotations (as ``embrl --env-arg``)."""
     try:
@@ -203,18 +185,9 @@ def method_config(panel: Panel, method: str, overrides: dict, outer_steps: int |
     As ``embrl train`` records it: ``em`` carries the estimator the method implies.
     """
     merged = {**panel.settings, **panel.method_settings.get(method, {}), **overrides}
-    top = {k: v for k, v in merged.items() if "." not in k}
     if outer_steps is not None:
-        top["num_outer_steps"] = outer_steps
-    config = TrainConfig(method=method)
-    nested = {}
-    for name in {k.split(".")[0] for k in merged if "." in k}:
-        inner = {k.split(".", 1)[1]: v for k, v in merged.items() if k.startswith(name + ".")}
-        nested[name] = dataclasses.replace(getattr(config, name), **inner)
-    try:
-        config = dataclasses.replace(config, **top, **nested)
-    except ValueError as err:
-        raise SystemExit(f"{method}: {err}") from None
+        merged["num_outer_steps"] = outer_steps
+    config = with_settings(TrainConfig(method=method), merged, method)
     return dataclasses.replace(config, em=config.em_config)
 
 

@@ -1,7 +1,7 @@
 """Table 3: offline landmark navigation, the paper's real-robot protocol (§VII-C) in simulation.
 
     python -m experiments.table3 [--methods p-embrl,tsr,or,ror] [--datasets 5] [--runs 5] [--seeds N]
-        [--prealign] [--model-steps 50] [--ppo-updates 200] [--out results/table3]
+        [--prealign] [--model-steps 50] [--ppo-updates 200] [--set FIELD=VALUE]... [--out results/table3]
 
 Protocol. ``--datasets`` datasets (dataset ``d`` from key ``fold_in(key(0),
 d)``), each ``--trajectories`` (50) episodes of ``--horizon`` (60) steps on
@@ -57,6 +57,14 @@ divided by its runs. After each block the files are rewritten;
 a rerun skips the blocks already there, so a killed run resumes; a different
 setup or config needs another ``--out``.
 
+``--set FIELD=VALUE`` (repeatable, needs ``--out``) changes a ``TrainConfig``
+setting for every method, as in ``experiments.reproduce``; the protocol's
+own settings (model steps, PPO updates, evaluation episodes, PPO after
+each model-learning step) are refused there and keep their flags. The
+results made with the former weight decay of 3 resume with ``--set
+em.weight_decay=3 --out results/table3`` (``results/ablation`` for the
+ablation): their stored configs are then this command's.
+
 ``--seeds N`` is N trials per method, ``N / datasets`` runs per dataset
 (``--seeds 30`` is the paper's trial count on a GPU). ``--tiny`` shrinks
 networks, particles and PPO batches for smoke tests.
@@ -86,7 +94,7 @@ from embrl_jax.offline import OFFLINE_MODEL_STEPS, OFFLINE_PPO_UPDATES, collect_
 from embrl_jax.rollout import random_rollouts
 from embrl_jax.stats import mean_interval
 from envs.landmark_aligned import aligned, prealign
-from experiments import commit, positive_int
+from experiments import commit, parse_settings, positive_int, with_settings
 
 TASK = "landmark_nav"
 METHODS = ("p-embrl", "tsr", "or", "ror")
@@ -131,6 +139,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ppo-updates", type=positive_int, default=OFFLINE_PPO_UPDATES)
     parser.add_argument("--eval-episodes", type=positive_int, default=None, help="default: TrainConfig's 8")
     parser.add_argument("--tiny", action="store_true", help="tiny networks and particles (smoke tests)")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a TrainConfig setting for every method (repeatable), e.g. em.weight_decay=3; needs --out")
     parser.add_argument("--out", default=None)
 
 
@@ -143,14 +153,31 @@ def trials(args) -> tuple[int, int]:
     return args.datasets, args.seeds // args.datasets
 
 
+# Settings the protocol fixes or its own flags set, refused by --set.
+_PROTOCOL_SETTINGS = {"model_steps": "--model-steps", "policy_updates": None, "ppo.num_updates": "--ppo-updates",
+                      "eval_episodes": "--eval-episodes"}  # fmt: skip
+
+
+def settings(args) -> dict:
+    """``--set``'s settings (``experiments.parse_settings``); exits on one the protocol fixes, and without ``--out``."""
+    parsed = parse_settings(args.set)
+    for name in parsed:
+        if name in _PROTOCOL_SETTINGS:
+            flag = _PROTOCOL_SETTINGS[name]
+            raise SystemExit(f"--set {name}: fixed by the protocol" + (f"; use {flag}" if flag else ""))
+    if parsed and not args.out:
+        raise SystemExit("--set changes the setup: pass an --out for its results")
+    return parsed
+
+
 def config(args, method: str, **em_changes) -> TrainConfig:
-    """The offline ``TrainConfig`` of ``method`` at the flags' budget (``em_changes``: ablation settings)."""
+    """The offline ``TrainConfig`` of ``method`` at the flags' budget and ``--set``'s settings, then ``em_changes``
+    (an ablation arm's)."""
     overrides = tiny_overrides() if args.tiny else {}
     if args.eval_episodes is not None:
         overrides["eval_episodes"] = args.eval_episodes
-    if em_changes:
-        overrides["em"] = dataclasses.replace(overrides.get("em", TRAIN_EM), **em_changes)
-    return offline_config(method, args.model_steps, args.ppo_updates, **overrides)
+    base = with_settings(offline_config(method, args.model_steps, args.ppo_updates, **overrides), settings(args))
+    return dataclasses.replace(base, em=dataclasses.replace(base.em, **em_changes)) if em_changes else base
 
 
 def _setup(args, runs: int) -> dict:

@@ -70,9 +70,18 @@ def landmark():
     return env, data
 
 
+def _flags(*argv: str) -> argparse.Namespace:
+    """The flags ``table3`` and ``ablation`` share, parsed from ``argv``."""
+    parser = argparse.ArgumentParser()
+    table3.add_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+TINY_BUDGET = ("--tiny", "--model-steps", "2", "--ppo-updates", "2")
+
+
 def _tiny(method: str):
-    flags = argparse.Namespace(tiny=True, eval_episodes=None, model_steps=2, ppo_updates=2)
-    return table3.config(flags, method)
+    return table3.config(_flags(*TINY_BUDGET), method)
 
 
 def test_offline_learner_jits_vmaps_and_uses_only_the_dataset(landmark):
@@ -142,12 +151,29 @@ def test_table3_script_writes_its_files_and_resumes(tmp_path, landmark):
 
 
 def test_the_smoothed_fraction_is_averaged_over_the_steps_that_choose():
-    config = lambda **em: table3.config(argparse.Namespace(tiny=True, eval_episodes=None, model_steps=20,
-                                                           ppo_updates=20), "p-embrl", **em)  # fmt: skip
+    config = lambda **em: table3.config(_flags("--tiny", "--model-steps", "20", "--ppo-updates", "20"), "p-embrl", **em)
     assert table3.choice_steps(config()) == 10  # the training default chooses in the first 10 steps
     assert table3.choice_steps(config(gate_smoothing_steps=None)) == 20
     assert table3.choice_steps(config(gate_smoothing=False)) == 20  # always smoothed: the fraction is 1
     assert table3.choice_steps(_tiny("tsr")) == 0
+
+
+def test_set_changes_every_methods_config_and_needs_an_out():
+    changed = _flags(*TINY_BUDGET, "--set", "em.weight_decay=3", "--set", "batch_size=4", "--out", "elsewhere")
+    for method in table3.METHODS:
+        default = _tiny(method)
+        want = dataclasses.replace(default, batch_size=4, em=dataclasses.replace(default.em, weight_decay=3.0))
+        assert table3.config(changed, method) == want
+    arm = table3.config(changed, "p-embrl", **ablation.ARMS["smooth"][1])  # an ablation arm's change on top
+    assert arm.em.weight_decay == 3.0 and arm.em.gate_smoothing is False
+    with pytest.raises(SystemExit, match="pass an --out"):
+        table3.config(_flags(*TINY_BUDGET, "--set", "em.weight_decay=3"), "tsr")
+    refused = [("model_steps=4", "fixed by the protocol; use --model-steps"), ("ppo.num_updates=4", "use --ppo-updates"),
+               ("policy_updates=model_step", "fixed by the protocol"), ("em.estimator=ekf", "expected FIELD=VALUE"),
+               ("em.weight_decay=-1", "EMConfig.weight_decay must be >= 0")]  # fmt: skip
+    for pair, message in refused:
+        with pytest.raises(SystemExit, match=message):
+            table3.config(_flags(*TINY_BUDGET, "--set", pair, "--out", "elsewhere"), "tsr")
 
 
 def test_seeds_are_trials_split_over_the_datasets():
