@@ -4,6 +4,7 @@ import argparse
 import dataclasses
 import os
 import subprocess
+import sys
 
 
 def positive_int(text: str) -> int:
@@ -22,6 +23,14 @@ def commit() -> str | None:
     except OSError:
         return None
     return (done.stdout.strip() or None) if done.returncode == 0 else None
+
+
+def command_line(script: str, argv: list[str] | None = None) -> str:
+    """The command as run, for a results folder's record: ``python -m experiments.<script>`` and its arguments.
+
+    ``argv``: the arguments (``sys.argv[1:]`` when None).
+    """
+    return " ".join([f"python -m experiments.{script}", *(sys.argv[1:] if argv is None else argv)])
 
 
 def parse_settings(pairs: list[str]) -> dict:

@@ -38,12 +38,11 @@ from __future__ import annotations
 import argparse
 import csv
 import os
-import sys
 
 import numpy as np
 
 from embrl_jax.stats import mean_interval
-from experiments import table3
+from experiments import command_line, table3
 
 ARMS = {
     "smooth": ("p-embrl", {"gate_smoothing": False}),
@@ -97,7 +96,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         raise SystemExit(f"--arms: unknown {unknown}; the arms are {tuple(ARMS)}")
     arms = {a: table3.config(args, ARMS[a][0], **ARMS[a][1]) for a in names}
     out = args.out or os.path.join("results", "ablation")
-    command = "python -m experiments.ablation " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = command_line("ablation", argv)
     title = "§VII-D ablation (simulated landmark_nav): always smoothing vs ELBO-gated smoothing"
     summary = table3.run(args, arms, title, out, command)
     table = fraction_table(os.path.join(out, "steps.csv"))

@@ -25,7 +25,6 @@ import argparse
 import dataclasses
 import json
 import os
-import sys
 import time
 
 import jax
@@ -36,7 +35,7 @@ from benchmarks.timing import machine
 from embrl_jax.stats import mean_interval
 from embrl_jax.rollout import random_return
 from embrl_jax.train import TrainConfig, make_train
-from experiments import parse_settings, with_settings
+from experiments import command_line, parse_settings, with_settings
 
 
 def interval(values):
@@ -83,7 +82,7 @@ def main():
     if overrides and not args.out:
         raise SystemExit("--set changes the setup: pass an --out for its results")
     out = args.out or os.path.join("results", "compare", f"{args.env}.json")
-    command = "python -m experiments.compare " + " ".join(sys.argv[1:])
+    command = command_line("compare")
     setup = {"env": args.env, "seeds": args.seeds, "outer_steps": args.outer_steps}
     if overrides:
         setup["settings"] = sorted(args.set)

@@ -35,7 +35,7 @@ import envs
 from benchmarks.timing import machine
 from embrl_jax.cli.plots import Curve, draw_curves
 from embrl_jax.train import make_train
-from experiments import parse_settings
+from experiments import command_line, parse_settings
 from experiments.compare import _config, _read, _write, interval
 
 GLITCH_VALUE = 100.0  # far outside every task's observation range: a stuck or overflowing sensor
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     if overrides:
         setup["settings"] = sorted(args.set)
     previous = _read(path, setup)
-    command = "python -m experiments.faults " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = command_line("faults", argv)
     record = {"setup": setup, "commands": [*previous.get("commands", []), command], "machine": machine()}
     results = previous.get("results", {})
     clean = envs.make(args.env)

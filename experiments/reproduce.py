@@ -75,7 +75,7 @@ from embrl_jax import cli, rollout
 from embrl_jax.cli import flags, plans, plots, runs
 from embrl_jax.stats import mean_interval, t_quantile
 from embrl_jax.train import TrainConfig
-from experiments import commit, parse_settings, with_settings
+from experiments import command_line, commit, parse_settings, with_settings
 
 SEEDS = 5  # the minimum on a 2-core CPU; the paper runs 30 (--seeds 30, for a GPU)
 RANDOM_KEY, RANDOM_EPISODES = 123, 64  # as experiments.compare
@@ -591,7 +591,7 @@ def main(argv=None) -> int:
         raise SystemExit("--set and --env-arg change the setup: pass an --out (and a --runs) for its results")
     out = args.out or "results"
     names = list(FIGURES.get(args.entry, (args.entry,)))
-    command = "python -m experiments.reproduce " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = command_line("reproduce", argv)
     panels, code = [], 0
     for name, methods in _selected(args, names).items():
         code, result = run_panel(args, name, methods, overrides, out, command)

@@ -79,7 +79,6 @@ import json
 import math
 import os
 import re
-import sys
 import time
 
 import jax
@@ -94,7 +93,7 @@ from embrl_jax.offline import OFFLINE_MODEL_STEPS, OFFLINE_PPO_UPDATES, collect_
 from embrl_jax.rollout import random_rollouts
 from embrl_jax.stats import mean_interval
 from envs.landmark_aligned import aligned, prealign
-from experiments import commit, parse_settings, positive_int, with_settings
+from experiments import command_line, commit, parse_settings, positive_int, with_settings
 
 TASK = "landmark_nav"
 METHODS = ("p-embrl", "tsr", "or", "ror")
@@ -431,7 +430,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         raise SystemExit(f"--methods: unknown {unknown}; Table 3's are {METHODS}")
     arms = {m: config(args, m) for m in methods}
     default_out = os.path.join("results", "table3", "prealigned" if args.prealign else "")
-    command = "python -m experiments.table3 " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = command_line("table3", argv)
     title = "Table 3 (simulated): total reward on landmark_nav" + (", pre-aligned detections" if args.prealign else "")
     summary = run(args, arms, title, default_out.rstrip(os.sep), command)
     print(markdown(summary, title, []))
