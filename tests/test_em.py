@@ -158,7 +158,9 @@ def _gating_run(gate, seed, batch):
     return em.model_learning_step(jax.random.key(seed + 100), state, batch, env, config)
 
 
-_gating_runs = jax.jit(jax.vmap(_gating_run, in_axes=(None, 0, 0)), static_argnums=0)
+# One seed after another (lax.map): tracing the vmapped step took 4.6 s against 1.0 s.
+_gating_runs = jax.jit(lambda gate, seeds, batches: jax.lax.map(lambda x: _gating_run(gate, *x), (seeds, batches)),
+                       static_argnums=0)
 
 
 @pytest.mark.slow
