@@ -221,3 +221,16 @@ def test_a_config_field_added_since_a_run_at_its_default_resumes_it():
     for changed in (dataclasses.replace(config, em=dataclasses.replace(config.em, angle_features=True)),
                     dataclasses.replace(config, batch_size=8)):  # fmt: skip
         assert table3.config_text(changed, earlier) != earlier
+
+
+def test_the_diagnostic_filters_scale_the_learned_noise_and_nothing_else():
+    from embrl_jax import em, models
+    from experiments.offline_filter import _scaled_noise
+
+    dynamics = em.em_init(jax.random.key(0), envs.make("pendulum"), em.EMConfig(hidden=(4,))).dynamics
+    raw = jax.random.normal(jax.random.key(1), dynamics.chol_raw.shape)  # a full lower part, unequal diagonal
+    dynamics = dynamics.replace(chol_raw=raw)
+    scaled = _scaled_noise(dynamics, 10.0)
+    np.testing.assert_allclose(models.noise_cov(scaled), 10.0 * models.noise_cov(dynamics), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(scaled.net), jax.tree.leaves(dynamics.net)):
+        np.testing.assert_array_equal(a, b)
