@@ -23,8 +23,9 @@ through ``true model`` was good and its filter lost the state. Writes
 nothing.
 
 With all of table3's runs (the default ``--run-ids``) the ``table3`` and
-``own`` columns are table3's ``runs.csv`` rows bit for bit on the machine
-that made them. A subset is another vmap width, which rounds differently,
+``own`` columns are table3's ``runs.csv`` rows on the machine that made
+them (dataset 4 of P-EMBRL at the default: all five runs to the 2-3 digits
+printed then). A subset is another vmap width, which rounds differently,
 and the runs diverge: dataset 4's runs 0, 1, 4 of P-EMBRL at the default,
 vmapped 3 wide, returned 0.20, 1.11, 0.01 against 1.56, -1.48, -2.00 in
 ``results/table3/runs.csv``.
@@ -40,10 +41,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from embrl_jax import models
+from embrl_jax import models, ppo
 from embrl_jax.learners import make_learner
 from embrl_jax.offline import make_offline
-from embrl_jax.train import TrainState, _episodes, _estimation_error
+from embrl_jax.rollout import run_policy
 from experiments import table3
 
 SCALES = (10.0, 100.0)
@@ -70,9 +71,13 @@ def diagnose(args) -> dict[str, np.ndarray]:
     episodes = config.eval_episodes
 
     def evaluate(executor, model, policy, key):
-        key_eval = jax.random.split(key, 5)[4]  # make_offline's evaluation key
-        evals = _episodes(key_eval, env, executor, TrainState(model, policy, None, key, None), episodes, None)
-        return jnp.stack([jnp.mean(jnp.sum(evals.rewards, axis=-1)), _estimation_error(executor, evals)])
+        """make_offline's evaluation (its key, episodes and filter): mean return, squared estimation error."""
+        act = lambda k, x, t: ppo.policy_action(policy, x)
+        online_filter = executor.online_filter(model)
+        keys = jax.random.split(jax.random.split(key, 5)[4], episodes)
+        evals = jax.vmap(lambda k: run_policy(k, env, act, online_filter))(keys)
+        error = jnp.mean((evals.beliefs - evals.states) ** 2)
+        return jnp.stack([jnp.mean(jnp.sum(evals.rewards, axis=-1)), error])
 
     def all_filters(state, key):
         model, policy = state.model, state.policy
@@ -103,7 +108,7 @@ def main(argv: list[str] | None = None) -> dict:
     print("| run | " + " | ".join(f"{n}: return, est. error" for n in names) + " | learned Q diag |")
     print("|---|" + "---|" * (len(names) + 1))
     for i, run in enumerate(results["ids"]):
-        cells = [f"{results[n][i, 0]:.2f}, {results[n][i, 1]:.3g}" for n in names]
+        cells = [f"{results[n][i, 0]:.4f}, {results[n][i, 1]:.4g}" for n in names]
         q = ", ".join(f"{x:.2e}" for x in results["q_diag"][i])
         print(f"| {run} | " + " | ".join(cells) + f" | {q} |")
     true_q = np.diagonal(np.asarray(envs.make(table3.TASK).true_ssm().transition_cov))
