@@ -58,11 +58,30 @@ def _scaled_noise(dynamics: models.DynamicsParams, scale: float) -> models.Dynam
     return dynamics.replace(chol_raw=lower + jnp.diag(diag))
 
 
+def _run_ids(text: str) -> list[int]:
+    """``--run-ids``: distinct run indices ``>= 0``; exits naming the flag otherwise."""
+    try:
+        ids = [int(i) for i in text.split(",")]
+    except ValueError:
+        ids = []
+    if not ids or min(ids) < 0 or len(set(ids)) != len(ids):
+        raise SystemExit(f"--run-ids must be distinct comma-separated run indices >= 0, got {text!r}")
+    return ids
+
+
+def _index(text: str) -> int:
+    """An ``argparse`` type: one index ``>= 0``."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
 def diagnose(args) -> dict[str, np.ndarray]:
     """``{filter name: (runs, 2) [return, estimation error]}`` plus ``"q_diag"``: ``(runs, D)``."""
     env = envs.make(table3.TASK)
     config = table3.config(args, args.method)
-    ids = [int(i) for i in args.run_ids.split(",")]
+    ids = _run_ids(args.run_ids)
     data = table3._dataset(env, env, args.dataset, args.trajectories)
     keys = table3._run_keys(args.dataset, max(ids) + 1)[jnp.asarray(ids)]
     states, metrics = jax.jit(jax.vmap(make_offline(env, config), in_axes=(0, None)))(keys, data)
@@ -99,7 +118,7 @@ def diagnose(args) -> dict[str, np.ndarray]:
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--method", default="p-embrl", choices=("p-embrl", "ek-embrl", "tsr"))
-    parser.add_argument("--dataset", type=int, default=4)
+    parser.add_argument("--dataset", type=_index, default=4, help="table3's dataset index (>= 0)")
     parser.add_argument("--run-ids", default="0,1,2,3,4", help="comma-separated run indices of table3's dataset")
     table3.add_arguments(parser)
     args = parser.parse_args(argv)
