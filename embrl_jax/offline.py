@@ -44,7 +44,7 @@ from embrl_jax.config import TRAIN_PPO, TrainConfig
 from embrl_jax.learners import make_learner
 from embrl_jax.rollout import run_policy
 from embrl_jax.task import TaskTrajectory
-from embrl_jax.train import TrainState, _episodes, _estimation_error, _learn_and_optimize
+from embrl_jax.train import TrainState, _learn_and_optimize, estimation_error, policy_episodes
 
 OFFLINE_MODEL_STEPS = 50
 """Model-learning steps of an offline run: a default ``TrainConfig`` run's total (10 outer steps x 5)."""
@@ -229,11 +229,10 @@ def make_offline(
         policy = ppo.ppo_init(key_policy, config.ppo, learner.policy_dim, env.action_dim)
         start = TrainState(model, policy, buf, key, jnp.zeros((), jnp.int32))
         model, policy, infos, ppo_info = _learn_and_optimize(key_learn, key_ppo, learner, config, start, buf)
-        evals = _episodes(key_eval, env, executor, start._replace(model=model, policy=policy), config.eval_episodes,
-                          None)
+        evals = policy_episodes(key_eval, env, executor, model, policy, config.eval_episodes)
         metrics = OfflineMetrics(
             returns=jnp.sum(evals.rewards, axis=-1),
-            estimation_error=_estimation_error(executor, evals),
+            estimation_error=estimation_error(executor, evals),
             model_error=learner.model_error(model, dataset),
             elbo=infos.elbo,
             accept_rate=infos.accept_rate,

@@ -57,15 +57,21 @@ class Trainer(NamedTuple):
     evaluate: Callable[[jax.Array, TrainState, int], tuple[jax.Array, jax.Array]]  # key, state, episodes
 
 
-def _episodes(key, env, learner: ModelLearner, state: TrainState, num: int, exploration_cov: float | None) -> Execution:
-    """``num`` episodes on the true system through the learner's filter (exploring when a covariance is given)."""
-    act = lambda x: ppo.policy_action(state.policy, x)
+def policy_episodes(
+    key, env, learner: ModelLearner, model, policy: ppo.PPOState, num: int, exploration_cov: float | None = None
+) -> Execution:
+    """``num`` episodes of ``policy`` on the true system ``env`` through ``learner.online_filter(model)``.
+
+    Deterministic actions, or Gaussian exploration with ``exploration_cov``;
+    the episodes' keys are ``jax.random.split(key, num)``.
+    """
+    act = lambda x: ppo.policy_action(policy, x)
     policy_fn = (lambda k, x, t: act(x)) if exploration_cov is None else explore(act, exploration_cov)
-    online_filter = learner.online_filter(state.model)
+    online_filter = learner.online_filter(model)
     return jax.vmap(lambda k: run_policy(k, env, policy_fn, online_filter))(jax.random.split(key, num))
 
 
-def _estimation_error(learner: ModelLearner, evals: Execution) -> jax.Array:
+def estimation_error(learner: ModelLearner, evals: Execution) -> jax.Array:
     """Mean squared error of the filter's summary against the true state (NaN where it is no state estimate)."""
     if not learner.estimates_state:
         return jnp.asarray(jnp.nan, evals.rewards.dtype)
@@ -125,7 +131,7 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
     horizon = int(env.horizon)
 
     def episodes(key, state: TrainState, num: int, exploration_cov: float | None) -> Execution:
-        return _episodes(key, env, learner, state, num, exploration_cov)
+        return policy_episodes(key, env, learner, state.model, state.policy, num, exploration_cov)
 
     def init(key: jax.Array) -> TrainState:
         key_model, key_policy, key_state = jax.random.split(key, 3)
@@ -150,7 +156,7 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
             env_steps=(new_state.outer_step * config.trajectories_per_step * horizon).astype(jnp.int32),
             eval_return=jnp.mean(jnp.sum(evals.rewards, axis=-1)),
             model_error=learner.model_error(model_state, data),
-            estimation_error=_estimation_error(learner, evals),
+            estimation_error=estimation_error(learner, evals),
             elbo=infos.elbo[-1],
             accept_rate=jnp.mean(infos.accept_rate),
             ppo_return=jnp.nanmean(ppo_info.episode_return[-5:]),
@@ -174,7 +180,7 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
           true state (NaN where the policy's input is not a state estimate).
         """
         evals = episodes(key, state, num_episodes, None)
-        return jnp.sum(evals.rewards, axis=-1), _estimation_error(learner, evals)
+        return jnp.sum(evals.rewards, axis=-1), estimation_error(learner, evals)
 
     return Trainer(init=init, chunk=chunk, train=train, evaluate=evaluate)
 
@@ -196,6 +202,8 @@ __all__ = [
     "TrainConfig",
     "TrainState",
     "Trainer",
+    "estimation_error",
     "make_train",
     "make_trainer",
+    "policy_episodes",
 ]

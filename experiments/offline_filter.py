@@ -41,10 +41,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from embrl_jax import models, ppo
+from embrl_jax import models
 from embrl_jax.learners import make_learner
 from embrl_jax.offline import make_offline
-from embrl_jax.rollout import run_policy
+from embrl_jax.train import estimation_error, policy_episodes
 from experiments import table3
 
 SCALES = (10.0, 100.0)
@@ -58,17 +58,6 @@ def _scaled_noise(dynamics: models.DynamicsParams, scale: float) -> models.Dynam
     return dynamics.replace(chol_raw=lower + jnp.diag(diag))
 
 
-def _run_ids(text: str) -> list[int]:
-    """``--run-ids``: distinct run indices ``>= 0``; exits naming the flag otherwise."""
-    try:
-        ids = [int(i) for i in text.split(",")]
-    except ValueError:
-        ids = []
-    if not ids or min(ids) < 0 or len(set(ids)) != len(ids):
-        raise SystemExit(f"--run-ids must be distinct comma-separated run indices >= 0, got {text!r}")
-    return ids
-
-
 def _index(text: str) -> int:
     """An ``argparse`` type: one index ``>= 0``."""
     value = int(text)
@@ -77,11 +66,19 @@ def _index(text: str) -> int:
     return value
 
 
+def _indices(text: str) -> list[int]:
+    """An ``argparse`` type: distinct comma-separated indices ``>= 0``."""
+    ids = [_index(t) for t in text.split(",")]
+    if len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"repeats an index: {text}")
+    return ids
+
+
 def diagnose(args) -> dict[str, np.ndarray]:
     """``{filter name: (runs, 2) [return, estimation error]}`` plus ``"q_diag"``: ``(runs, D)``."""
     env = envs.make(table3.TASK)
     config = table3.config(args, args.method)
-    ids = _run_ids(args.run_ids)
+    ids = args.run_ids
     data = table3._dataset(env, env, args.dataset, args.trajectories)
     keys = table3._run_keys(args.dataset, max(ids) + 1)[jnp.asarray(ids)]
     states, metrics = jax.jit(jax.vmap(make_offline(env, config), in_axes=(0, None)))(keys, data)
@@ -91,12 +88,8 @@ def diagnose(args) -> dict[str, np.ndarray]:
 
     def evaluate(executor, model, policy, key):
         """make_offline's evaluation (its key, episodes and filter): mean return, squared estimation error."""
-        act = lambda k, x, t: ppo.policy_action(policy, x)
-        online_filter = executor.online_filter(model)
-        keys = jax.random.split(jax.random.split(key, 5)[4], episodes)
-        evals = jax.vmap(lambda k: run_policy(k, env, act, online_filter))(keys)
-        error = jnp.mean((evals.beliefs - evals.states) ** 2)
-        return jnp.stack([jnp.mean(jnp.sum(evals.rewards, axis=-1)), error])
+        evals = policy_episodes(jax.random.split(key, 5)[4], env, executor, model, policy, episodes)
+        return jnp.stack([jnp.mean(jnp.sum(evals.rewards, axis=-1)), estimation_error(executor, evals)])
 
     def all_filters(state, key):
         model, policy = state.model, state.policy
@@ -119,7 +112,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--method", default="p-embrl", choices=("p-embrl", "ek-embrl", "tsr"))
     parser.add_argument("--dataset", type=_index, default=4, help="table3's dataset index (>= 0)")
-    parser.add_argument("--run-ids", default="0,1,2,3,4", help="comma-separated run indices of table3's dataset")
+    parser.add_argument("--run-ids", type=_indices, default="0,1,2,3,4", help="comma-separated run indices of table3's dataset")
     table3.add_arguments(parser)
     args = parser.parse_args(argv)
     results = diagnose(args)
