@@ -50,8 +50,9 @@ max of the returns over all runs, the normalized score (mean - random) /
 (TSR - random) (empty where TSR is not above random), the mean smoothed
 fraction and the wall seconds, plus a ``random`` row of 64 uniformly
 random-action episodes), ``table.md`` and
-``setup.json`` (the setup, each method's config, the commands, the
-latest machine and every machine that ran rows into the folder). ``wall``
+``setup.json`` (the setup, each method's config, the commands, and
+every machine that trained rows into the folder, the latest as
+``machine``; a resume with nothing left to train adds none). ``wall``
 is a block's seconds (compilation included in a method's first block)
 divided by its runs. After each block the files are rewritten;
 a rerun skips the blocks already there, so a killed run resumes; a different
@@ -62,8 +63,9 @@ setting for every method, as in ``experiments.reproduce``; the protocol's
 own settings (model steps, PPO updates, evaluation episodes, PPO after
 each model-learning step) are refused there and keep their flags. The
 results made with the former weight decay of 3 resume with ``--set
-em.weight_decay=3 --out results/table3`` (``results/ablation`` for the
-ablation): their stored configs are then this command's.
+em.weight_decay=3 --out results/table3/wd3`` (``results/table3/wd3/prealigned``
+with ``--prealign``, ``results/ablation`` for the ablation): their stored
+configs are then this command's.
 
 ``--seeds N`` is N trials per method, ``N / datasets`` runs per dataset
 (``--seeds 30`` is the paper's trial count on a GPU). ``--tiny`` shrinks
@@ -257,14 +259,20 @@ def _open_record(out: str, setup: dict, configs: dict, command: str) -> dict:
         record["configs"][name] = repr(config)
     if command not in record["commands"]:  # a resumed run lists its command once
         record["commands"].append(command)
-    # Every machine that ran rows into the folder, in order (the same code can round differently on another):
-    here = machine()
-    machines = record.get("machines", [record["machine"]] if "machine" in record else [])
-    if here not in machines:
-        machines.append(here)
-    record["machines"] = machines
-    record["machine"] = here
+    record.setdefault("machines", [record["machine"]] if "machine" in record else [])
     return record
+
+
+def _note_machine(record: dict) -> None:
+    """Adds this machine to ``record``'s machines; called for each block trained, so a resume with none left adds none.
+
+    ``machines`` lists every machine that ran rows into the folder, in order
+    (the same code can round differently on another); ``machine`` is the last.
+    """
+    here = machine()
+    if here not in record["machines"]:
+        record["machines"].append(here)
+    record["machine"] = here
 
 
 def choice_steps(config: TrainConfig) -> int:
@@ -388,6 +396,8 @@ def run(args, arms: dict[str, TrainConfig], title: str, default_out: str, comman
         for name, cfg in arms.items():
             if _done(rows, d, name, runs):
                 continue
+            _note_machine(record)  # before the block writes rows
+            _write_json(os.path.join(out, "setup.json"), record)
             data = _dataset(env, learn_env, d, args.trajectories) if data is None else data
             if name not in compiled:
                 compiled[name] = jax.jit(jax.vmap(make_offline(env, cfg, learn_env), in_axes=(0, None)))

@@ -131,21 +131,23 @@ def _check_outputs(out, columns_of_runs, names, trials):
 
 
 @pytest.mark.slow
-def test_table3_script_writes_its_files_and_resumes(tmp_path, landmark):
+def test_table3_script_writes_its_files_and_resumes(tmp_path, landmark, monkeypatch):
     out = str(tmp_path / "table3")
     table3.main(SHRUNK + ["--methods", "tsr", "--out", out])
     runs, summary = _check_outputs(out, table3.RUN_COLUMNS, ["tsr"], 2)
     # 1 for TSR itself, or empty where its mean is not above random's (as it may be at this budget).
     assert summary[0]["normalized"] in ("1.0", "nan")
     before = _text(os.path.join(out, "runs.csv"))
-    # A rerun (after a kill, say) skips the finished blocks.
+    # A rerun (after a kill, say) skips the finished blocks; on another machine, with
+    # nothing left to train, it does not list that machine as one that ran rows.
+    monkeypatch.setattr(table3, "machine", lambda: "another machine")
     table3.main(SHRUNK + ["--methods", "tsr", "--out", out])
     assert _text(os.path.join(out, "runs.csv")) == before
     # Each row names the code that ran it; a resumed run lists its command once.
     assert {r["commit"] for r in runs} == {commit() or "unknown"}
     with open(os.path.join(out, "setup.json")) as f:
         record = json.load(f)
-    assert len(record["commands"]) == 1 and record["machines"] == [record["machine"]]
+    assert len(record["commands"]) == 1 and record["machines"] == [record["machine"]] != ["another machine"]
     with pytest.raises(SystemExit, match="another --out"):
         table3.main(SHRUNK + ["--methods", "tsr", "--out", out, "--prealign"])
 
