@@ -39,7 +39,12 @@ _PACKAGES = ("jaxlib", "flax", "optax", "numpy")
 
 
 def _cpu() -> str:
-    """The CPU's model name and its widest x86 vector extension, from ``/proc/cpuinfo`` where there is one."""
+    """The CPU's model name, family and model numbers and widest x86 vector extension, from ``/proc/cpuinfo``.
+
+    The numbers tell apart CPUs that share a name and an extension (the
+    same code gave other Table 3 returns on two AMD EPYC hosts, both with
+    avx512f). Empty where there is no ``/proc/cpuinfo``.
+    """
     try:
         with open("/proc/cpuinfo") as f:
             first = f.read().split("\n\n")[0]  # the first processor's block
@@ -52,7 +57,8 @@ def _cpu() -> str:
     name = fields.get("model name", "")
     flags = fields.get("flags", "").split()
     widest = next((f for f in ("avx512f", "avx2", "avx") if f in flags), None)
-    return ", ".join(part for part in (name, widest) if part)
+    family = f"family {fields['cpu family']} model {fields['model']}" if "cpu family" in fields and "model" in fields else None
+    return ", ".join(part for part in (name, family, widest) if part)
 
 
 def machine() -> str:
