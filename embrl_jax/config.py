@@ -195,6 +195,11 @@ class EMConfig:
         _widths("EMConfig.hidden", self.hidden)
         checks.optional_positive_number("EMConfig.outlier_threshold", self.outlier_threshold)
 
+    @property
+    def subsamples(self) -> bool:
+        """Whether the M-steps draw subsets of the smoothed trajectories (the particle E-step's only)."""
+        return self.estimator == "pf" and self.m_step_samples is not None and self.m_step_samples < self.num_smoothed
+
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:

@@ -669,11 +669,6 @@ def _stochastic_m_loss(dynamics: models.DynamicsParams, scored: _Scored, ctx: _C
     return _m_loss(dynamics, subset, ctx)
 
 
-def _subsamples(config: EMConfig) -> bool:
-    """Whether the M-steps draw subsets of the smoothed trajectories (the particle E-step's only)."""
-    return config.estimator == "pf" and config.m_step_samples is not None and config.m_step_samples < config.num_smoothed
-
-
 def _e_step_all(keys: jax.Array, filter_ssm: GaussianSSM, model_ssm: GaussianSSM, ctx: _Context) -> EStepOut:
     """``e_step`` on every trajectory of the batch (keys ``(B,)``)."""
     obs_log_prob = getattr(ctx.env, "observation_log_prob", None)
@@ -703,7 +698,7 @@ def _batch_e_step(key: jax.Array, dynamics: models.DynamicsParams, use_prior: ja
 def _run_em_iteration(ctx: _Context, carry: _EMCarry, index: jax.Array, key: jax.Array) -> _EMCarry:
     """E-step with gated smoothing, then gated M-steps; a rejected first M-step ends the batch."""
     use_prior = jnp.logical_and(index == 0, ctx.step < ctx.config.prior_steps)
-    stochastic = _subsamples(ctx.config)
+    stochastic = ctx.config.subsamples
     key_e, key_m = jax.random.split(key) if stochastic else (key, None)
     out = _batch_e_step(key_e, carry.dynamics, use_prior, ctx)
     scored = _scored(out, ctx)

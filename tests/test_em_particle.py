@@ -106,8 +106,9 @@ def test_subsample_posterior_draws_distinct_paths_of_each_trajectory():
     with pytest.raises(ValueError, match=r"EMConfig.m_step_samples must be a positive int"):
         em.EMConfig(m_step_samples=0)
     # As many draws as smoothed trajectories (or more) is the plain M-step on all of them.
-    assert not em._subsamples(em.EMConfig(num_smoothed=4, m_step_samples=8))
-    assert em._subsamples(em.EMConfig(num_smoothed=16, m_step_samples=8))
+    assert not em.EMConfig(num_smoothed=4, m_step_samples=8).subsamples
+    assert em.EMConfig(num_smoothed=16, m_step_samples=8).subsamples
+    assert not em.EMConfig(estimator="ekf", num_smoothed=16, m_step_samples=8).subsamples  # the EKF smoother has no draws
 
 
 # ---------------------------------------------------------------------------
