@@ -53,7 +53,7 @@ def time_steps(task: str, repeats: int, batch_size: int = 16, horizon: int = 100
         state = learner.init(jax.random.key(1))
         compile_s[method], fn = compile_seconds(jax.jit(learner.step), key, state, batch)
         compiled[method] = (lambda fn=fn, s=state: fn(key, s, batch))
-        policy = ppo.ppo_init(jax.random.key(3), config.ppo, learner.policy_dim, env.action_dim)
+        policy = ppo.ppo_init(jax.random.key(3), config.ppo, learner.policy_dim, env.action_dim, learner.policy_angle_dims)
         train_ppo = jax.jit(lambda k, p, s, lr=learner, c=config: ppo.ppo_train(k, p, lr.mdp(s), c.ppo))
         compile_s[f"{method} ppo"], fn = compile_seconds(train_ppo, key, policy, state)
         compiled[f"{method} ppo"] = (lambda fn=fn, p=policy, s=state: fn(key, p, s))

@@ -34,7 +34,7 @@ def time_run(env, config, seeds, repeats):
 def ppo_throughput(env, config, repeats):
     learner = make_learner(env, config)
     mdp = learner.mdp(learner.init(jax.random.key(1)))
-    state = ppo.ppo_init(jax.random.key(2), config.ppo, learner.policy_dim, env.action_dim)
+    state = ppo.ppo_init(jax.random.key(2), config.ppo, learner.policy_dim, env.action_dim, learner.policy_angle_dims)
     step = jax.jit(lambda k, s: ppo.ppo_train(k, s, mdp, config.ppo))
     key = jax.random.key(3)
     compile_s, compiled = compile_seconds(step, key, state)
@@ -60,7 +60,7 @@ def part_scaling(env, config, seeds, repeats):
         return learner.step(jax.random.fold_in(key, 1), learner.init(key), data)
 
     def ppo_call(key):
-        policy = ppo.ppo_init(key, config.ppo, learner.policy_dim, env.action_dim)
+        policy = ppo.ppo_init(key, config.ppo, learner.policy_dim, env.action_dim, learner.policy_angle_dims)
         return ppo.ppo_train(jax.random.fold_in(key, 1), policy, learner.mdp(learner.init(key)), config.ppo)
 
     out = {}

@@ -100,7 +100,7 @@ class EMConfig:
       weight_decay: AdamW decay of the dynamics network (MAP-EM); 0, the paper's maximum-likelihood EM.
       max_grad_norm: global-norm clip; 10 bounds the steps an early, poor posterior's residuals would give.
       hidden: hidden widths of the residual MLP; (64, 64) fits every task's dynamics.
-      angle_features: the learned networks see the task's angle coordinates as (sin, cos); off, the plain MLP.
+      angle_features: the learned networks see the task's angle coordinates as (sin, cos); TRAIN_EM turns it on.
       init_noise: initial Q_phi diagonal; 0.01, ten times the tasks' noise, so early E-steps follow the data.
       min_noise: floor on the learned Q_phi diagonal (variance); keeps the filter's noise from collapsing (§VIII).
       known_noise: fix Q_phi to the task's transition covariance (Fig. 1f); False learns it, as the paper does.
@@ -219,9 +219,11 @@ class PPOConfig:
       value_clip_eps: value clip in return units (inf: none); 10, as 0.2 freezes a critic of O(10-100) returns.
       vf_coef: value loss weight; 0.5 sets the critic's share of the clipped gradient norm.
       ent_coef: entropy bonus; 0, since the learned log-std explores on its own in continuous control.
+      action_bound_coef: weight of the penalty on the policy mean beyond the action box (ppo.action_bound_loss); 0: off.
       max_grad_norm: global-norm clip; 0.5 guards against outlier returns in a learned model.
       hidden_sizes: tanh MLP widths of policy and critic; (64, 64) suffices for low-dimensional states.
       init_log_std: initial log-std; -0.5 (std ~0.6) explores [-1, 1] actions without saturating the clip.
+      angle_features: the policy and critic see the angle coordinates of their input as (sin, cos); TRAIN_PPO turns it on.
       normalize_observations: running standardization of inputs; off, as task states are O(1) and heavy-tailed.
       normalize_advantages: per-minibatch standardization, which makes the rate independent of reward scale.
     """
@@ -239,9 +241,11 @@ class PPOConfig:
     value_clip_eps: float = 10.0
     vf_coef: float = 0.5
     ent_coef: float = 0.0
+    action_bound_coef: float = 0.0
     max_grad_norm: float = 0.5
     hidden_sizes: tuple[int, ...] = (64, 64)
     init_log_std: float = -0.5
+    angle_features: bool = False
     normalize_observations: bool = False
     normalize_advantages: bool = True
 
@@ -253,10 +257,10 @@ class PPOConfig:
         _positive("PPOConfig.value_clip_eps", self.value_clip_eps, allow_inf=True)
         for name in ("gamma", "gae_lambda"):
             checks.number_in(f"PPOConfig.{name}", getattr(self, name), 0.0, 1.0)
-        for name in ("vf_coef", "ent_coef"):
+        for name in ("vf_coef", "ent_coef", "action_bound_coef"):
             _nonnegative(f"PPOConfig.{name}", getattr(self, name))
         checks.number_in("PPOConfig.init_log_std", self.init_log_std, -math.inf, math.inf, True, True)
-        for name in ("anneal_lr", "normalize_observations", "normalize_advantages"):
+        for name in ("anneal_lr", "angle_features", "normalize_observations", "normalize_advantages"):
             checks.boolean(f"PPOConfig.{name}", getattr(self, name))
         _widths("PPOConfig.hidden_sizes", self.hidden_sizes)
         if self.batch_size % self.num_minibatches:
@@ -281,8 +285,8 @@ class PPOConfig:
         return self.batch_size * self.num_updates
 
 
-TRAIN_EM = EMConfig(gate_tolerance=1.0, m_step_samples=8)
-"""``TrainConfig().em``: ``EMConfig()`` with two changes for training runs, the same for every method.
+TRAIN_EM = EMConfig(gate_tolerance=1.0, m_step_samples=8, angle_features=True)
+"""``TrainConfig().em``: ``EMConfig()`` with three changes for training runs, the same for every method.
 
 - ``gate_tolerance=1.0`` nat per trajectory: Adam's steps oscillate by about
   that much near a fit, and a strict gate rejects them and stalls learning
@@ -294,6 +298,22 @@ TRAIN_EM = EMConfig(gate_tolerance=1.0, m_step_samples=8)
   (0.0415 ± 0.0070 against 0.0405 ± 0.0061 with all 32, 3 seeds;
   ``python -m experiments.m_step_samples``). EK-EMBRL's closed-form Q and
   the regression learners are unaffected.
+- ``angle_features=True``: every learned network (the dynamics MLP, OR's
+  observation model, ROR's LSTM and head) sees the task's angle coordinates
+  as ``(sin, cos)``; with ``TRAIN_PPO``'s ``angle_features`` the policy and
+  critic do too. The tasks' headings and joint angles are unwrapped, and a
+  policy that turns keeps driving them out of the range the networks were
+  fit on. Measured with ``TRAIN_PPO.angle_features`` on (5 seeds, seeds
+  ``split(key(0), 5)``, the old default's Fig. 1 runs as the reference):
+  on two_link_arm TSR's final returns went from -17.0, -34.4, -40.8, -10.8,
+  -10.5 to -10.7, -10.5, -9.2, -10.8, -10.2, its held-out one-step error at
+  step 10 to 0.0011 on every seed (the old seeds 1 and 2 grew to 0.04 and
+  0.14 on fresh data as their arms left the fitted angles); on diff_drive
+  EK-EMBRL with the model's embedding alone gave -36, -85, -51, -107, -41
+  (one seed still spinning in place), with the policy's alone -77, -88, -46,
+  -66, -35, with both -64, -66, -68, -87, -60, and with neither (the old
+  default) -109, -90, -46, -69, -115. The paper's plain MLP is
+  ``EMConfig()``'s default, or ``--set em.angle_features=false``.
 
 No weight decay (``weight_decay=0``, the paper's maximum-likelihood
 M-step). A decay of 3 on the dynamics network was the default until every
@@ -308,9 +328,25 @@ every method, so the paper's recipe is the default and ``weight_decay=3``
 an option (``experiments/README.md``, "Weight decay").
 """
 
-TRAIN_PPO = PPOConfig(num_updates=20)
+TRAIN_PPO = PPOConfig(num_updates=20, angle_features=True)
 """``TrainConfig().ppo``: 20 updates (82k model steps) per outer step, warm-started, so that 10 outer
-steps give PPO about as many updates as it needs on the true pendulum."""
+steps give PPO about as many updates as it needs on the true pendulum; and the policy and critic see
+the angle coordinates of their input as ``(sin, cos)`` (``angle_features``).
+
+Why the angles: a policy of the raw, unwrapped heading that starts turning in place (the first
+outer step's model, fit to 8 random episodes, can make that look good) drives the heading to tens
+of radians, where its tanh MLP saturates to the same output, so it keeps turning whatever the model
+now says. This was the old default's "PPO stalls in an accurate model" failure: lidar_nav TSR seed 4
+and diff_drive EK-EMBRL seeds 0 and 4 turned in place at full wheel speed for the whole run (their
+evaluation actions were at a bound 97-100% of the time, return at the stand-still level). With the
+embedding, lidar_nav TSR's five seeds ended at -111, -116, -113, -121, -135 (before: -146, -123,
+-120, -116, -183) and no diff_drive EK-EMBRL seed turned in place (the numbers are at
+``TRAIN_EM``). ``--set ppo.angle_features=false`` is the plain MLP.
+
+``action_bound_coef`` stays 0: a penalty of 1 on the mean beyond the action box kept the means in
+it but freed neither the lidar_nav seed nor the two diff_drive seeds above (same seeds, without the
+angle embedding), so it is an option, not a default.
+"""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -25,3 +25,14 @@ class Metrics(NamedTuple):
     # Faults, summed over the outer step's model-learning steps (0 for loops that do not report them):
     num_dropped: jax.Array = np.int32(0)  # () int32 batch trajectories left out as non-finite (LearnInfo.num_dropped)
     num_gated: jax.Array = np.int32(0)  # () int32 observations the E-step's outlier gate treated as missing
+    # Diagnostics of the failure modes (NaN where a loop or a method does not define them):
+    # one-step squared error of the learned mean map on the evaluation episodes' true states: trajectories
+    # collected after the model learned and never in its replay buffer (held out; model_error is not)
+    heldout_model_error: jax.Array = np.float32(np.nan)
+    # squared error of the learned reward model on the evaluation episodes' true transitions (held out);
+    # NaN where the task's reward is known or the model's space is not the state space
+    heldout_reward_error: jax.Array = np.float32(np.nan)
+    action_std: jax.Array = np.float32(np.nan)  # the policy's mean standard deviation after the outer step's PPO
+    eval_abs_action: jax.Array = np.float32(np.nan)  # mean |action| of the evaluation episodes (clipped actions)
+    # fraction of the evaluation episodes' action entries at a bound of the action box (saturated policy)
+    eval_saturation: jax.Array = np.float32(np.nan)

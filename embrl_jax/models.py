@@ -431,19 +431,45 @@ def _dense(features: int, scale: float, name: str) -> nn.Dense:
     return nn.Dense(features, kernel_init=orthogonal_init(scale), bias_init=nn.initializers.zeros, name=name)
 
 
+_ANGLE_MARKER = "angle_"
+
+
+def _angle_markers(module: nn.Module, angle_dims: tuple[int, ...]) -> None:
+    """Declares each input angle coordinate ``i`` as a scalar parameter ``angle_<i>`` (always 0, never used).
+
+    ``policy_net`` and ``value_net`` rebuild a network from its parameters
+    alone (the widths from the kernels' shapes); these markers carry which
+    inputs the network embeds as ``(sin, cos)`` the same way. Their gradient
+    is zero, so no optimizer moves them.
+    """
+    for i in angle_dims:
+        module.param(f"{_ANGLE_MARKER}{i}", nn.initializers.zeros, ())
+
+
+def angle_dims_of(params: Params) -> tuple[int, ...]:
+    """The input coordinates a policy or value network sees as ``(sin, cos)``, read off its markers."""
+    layers = params["params"]
+    return tuple(sorted(int(name[len(_ANGLE_MARKER):]) for name in layers if name.startswith(_ANGLE_MARKER)))
+
+
 class GaussianPolicy(nn.Module):
     """Diagonal Gaussian policy: ``tanh`` MLP mean, state-independent log-std.
 
     ``__call__(observation (..., D)) -> (mean (..., A), log_std (A,))``.
+    ``angle_dims``: coordinates of the observation the MLP sees as ``(sin,
+    cos)`` (``embed_angles``), so the policy is ``2 pi``-periodic in them;
+    ``()``, the default, feeds the observation as it is.
     """
 
     action_dim: int
     hidden_sizes: Sequence[int] = (64, 64)
     init_log_std: float = 0.0
+    angle_dims: tuple[int, ...] = ()
 
     @nn.compact
     def __call__(self, observation: jax.Array) -> tuple[jax.Array, jax.Array]:
-        x = observation
+        _angle_markers(self, self.angle_dims)
+        x = embed_angles(observation, tuple(self.angle_dims))
         for i, size in enumerate(self.hidden_sizes):
             x = jnp.tanh(_dense(size, math.sqrt(2.0), f"hidden_{i}")(x))
         mean = _dense(self.action_dim, 0.01, "mean")(x)
@@ -452,13 +478,15 @@ class GaussianPolicy(nn.Module):
 
 
 class ValueNetwork(nn.Module):
-    """State-value function: ``tanh`` MLP, ``__call__(observation (..., D)) -> (...)``."""
+    """State-value function: ``tanh`` MLP, ``__call__(observation (..., D)) -> (...)``; ``angle_dims`` as the policy's."""
 
     hidden_sizes: Sequence[int] = (64, 64)
+    angle_dims: tuple[int, ...] = ()
 
     @nn.compact
     def __call__(self, observation: jax.Array) -> jax.Array:
-        x = observation
+        _angle_markers(self, self.angle_dims)
+        x = embed_angles(observation, tuple(self.angle_dims))
         for i, size in enumerate(self.hidden_sizes):
             x = jnp.tanh(_dense(size, math.sqrt(2.0), f"hidden_{i}")(x))
         return _dense(1, 1.0, "value")(x)[..., 0]
@@ -474,17 +502,19 @@ def _hidden_sizes(params: Params) -> tuple[int, ...]:
 def policy_net(policy_params: Params) -> GaussianPolicy:
     """The ``GaussianPolicy`` whose parameters these are (architecture read from the shapes)."""
     action_dim = int(policy_params["params"]["mean"]["kernel"].shape[1])
-    return GaussianPolicy(action_dim=action_dim, hidden_sizes=_hidden_sizes(policy_params))
+    return GaussianPolicy(
+        action_dim=action_dim, hidden_sizes=_hidden_sizes(policy_params), angle_dims=angle_dims_of(policy_params)
+    )
 
 
 def value_net(value_params: Params) -> ValueNetwork:
     """The ``ValueNetwork`` whose parameters these are (architecture read from the shapes)."""
-    return ValueNetwork(hidden_sizes=_hidden_sizes(value_params))
+    return ValueNetwork(hidden_sizes=_hidden_sizes(value_params), angle_dims=angle_dims_of(value_params))
 
 
 def input_dim(params: Params) -> int:
-    """``D``, the size of the observation a policy or value network reads."""
-    return int(params["params"]["hidden_0"]["kernel"].shape[0])
+    """``D``, the size of the observation a policy or value network reads (before its angles' embedding)."""
+    return int(params["params"]["hidden_0"]["kernel"].shape[0]) - len(angle_dims_of(params))
 
 
 def action_distribution(mean: jax.Array, log_std: jax.Array) -> distrax.MultivariateNormalDiag:

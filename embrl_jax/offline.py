@@ -226,7 +226,7 @@ def make_offline(
         # Under vmap the runs are initialized one after another: flax's orthogonal initializer (ROR's LSTM) runs
         # LAPACK's QR, whose batched CPU kernel deadlocked XLA's 2-thread pool with 5 runs vmapped.
         model = jax.custom_batching.sequential_vmap(learner.init)(key_model)
-        policy = ppo.ppo_init(key_policy, config.ppo, learner.policy_dim, env.action_dim)
+        policy = ppo.ppo_init(key_policy, config.ppo, learner.policy_dim, env.action_dim, learner.policy_angle_dims)
         start = TrainState(model, policy, buf, key, jnp.zeros((), jnp.int32))
         model, policy, infos, ppo_info = _learn_and_optimize(key_learn, key_ppo, learner, config, start, buf)
         evals = policy_episodes(key_eval, env, executor, model, policy, config.eval_episodes)

@@ -73,7 +73,7 @@ reached them.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -95,6 +95,7 @@ __all__ = [
     "RunningStats",
     "Transition",
     "UpdateBatch",
+    "action_bound_loss",
     "collect_rollout",
     "episode_returns",
     "evaluate",
@@ -249,6 +250,7 @@ class LossInfo(NamedTuple):
     entropy: jax.Array  # () mean policy entropy (nats)
     approx_kl: jax.Array  # () E[(rho - 1) - log rho], KL(pi_old || pi) estimate
     clip_fraction: jax.Array  # () fraction of samples with |rho - 1| > clip_eps
+    bound_loss: jax.Array  # () mean squared excess of the policy mean beyond the action bounds (action_bound_loss)
 
 
 class PPOInfo(NamedTuple):
@@ -262,6 +264,7 @@ class PPOInfo(NamedTuple):
     entropy: jax.Array
     approx_kl: jax.Array
     clip_fraction: jax.Array
+    bound_loss: jax.Array
 
 
 # ---------------------------------------------------------------------------
@@ -364,13 +367,51 @@ def value_loss(values: ArrayLike, old_values: ArrayLike, returns: ArrayLike, cli
     return 0.5 * jnp.mean(jnp.maximum((values - returns) ** 2, (clipped - returns) ** 2))
 
 
-def ppo_loss(params: PPOParams, batch: UpdateBatch, config: PPOConfig) -> tuple[jax.Array, LossInfo]:
-    """The total PPO loss of one minibatch: policy + ``vf_coef`` value - ``ent_coef`` entropy.
+def action_bound_loss(mean: ArrayLike, action_low: ArrayLike, action_high: ArrayLike) -> jax.Array:
+    """Mean squared excess of the policy mean beyond the action box, in half-widths of the box.
+
+    ``E_batch[ sum_a (relu(mu_a - high_a)^2 + relu(low_a - mu_a)^2) / h_a^2 ]``
+    with ``h = (high - low) / 2``. Zero while the mean lies inside the box.
+    A sampled action is clipped to the box, so once the mean has left it by
+    a few standard deviations every sample is clipped to the same bound, the
+    advantages no longer depend on the sample, and the clipped objective
+    gives the mean no gradient back: PPO stalls there. This penalty is the
+    gradient back (rl_games' ``bounds_loss``; here with no soft margin).
+
+    Args:
+      mean: ``(M, A)`` policy means.
+      action_low: ``(A,)``.
+      action_high: ``(A,)``.
+
+    Returns:
+      ``()``.
+
+    >>> import jax.numpy as jnp
+    >>> round(float(action_bound_loss(jnp.array([[0.5], [2.0], [-3.0]]), jnp.array([-1.0]), jnp.array([1.0]))), 4)
+    1.6667
+    """
+    mean = jnp.asarray(mean)
+    low = jnp.broadcast_to(jnp.asarray(action_low, mean.dtype), mean.shape)
+    high = jnp.broadcast_to(jnp.asarray(action_high, mean.dtype), mean.shape)
+    half = jnp.maximum((high - low) / 2.0, jnp.finfo(mean.dtype).tiny)
+    excess = (jax.nn.relu(mean - high) + jax.nn.relu(low - mean)) / half
+    return jnp.mean(jnp.sum(excess**2, axis=-1))
+
+
+def ppo_loss(
+    params: PPOParams,
+    batch: UpdateBatch,
+    config: PPOConfig,
+    action_bounds: tuple[ArrayLike, ArrayLike] | None = None,
+) -> tuple[jax.Array, LossInfo]:
+    """The total PPO loss of one minibatch: policy + ``vf_coef`` value - ``ent_coef`` entropy + ``action_bound_coef`` bound.
 
     Args:
       params: current parameters.
       batch: one minibatch, leading axis ``M``.
       config: coefficients and ``clip_eps``.
+      action_bounds: ``(action_low (A,), action_high (A,))`` of the MDP, for
+        ``action_bound_loss``; None leaves the bound term out (it reads 0).
 
     Returns:
       ``(loss (), LossInfo)``.
@@ -384,7 +425,13 @@ def ppo_loss(params: PPOParams, batch: UpdateBatch, config: PPOConfig) -> tuple[
     pg = policy_loss(log_probs, batch.log_probs, advantages, config.clip_eps)
     vl = value_loss(values, batch.values, batch.returns, config.value_clip_eps)
     entropy = jnp.mean(dist.entropy())
+    if action_bounds is None:
+        bound = jnp.zeros((), pg.dtype)
+    else:
+        bound = action_bound_loss(dist.mean(), *action_bounds)
     total = pg + config.vf_coef * vl - config.ent_coef * entropy
+    if config.action_bound_coef > 0:
+        total = total + config.action_bound_coef * bound
     log_ratio = log_probs - batch.log_probs
     ratio = jnp.exp(log_ratio)
     info = LossInfo(
@@ -394,6 +441,7 @@ def ppo_loss(params: PPOParams, batch: UpdateBatch, config: PPOConfig) -> tuple[
         entropy=entropy,
         approx_kl=jax.lax.stop_gradient(jnp.mean((ratio - 1.0) - log_ratio)),
         clip_fraction=jax.lax.stop_gradient(jnp.mean((jnp.abs(ratio - 1.0) > config.clip_eps).astype(ratio.dtype))),
+        bound_loss=jax.lax.stop_gradient(bound),
     )
     return total, info
 
@@ -490,6 +538,7 @@ def ppo_update(
     batch: UpdateBatch,
     config: PPOConfig,
     lr_scale: ArrayLike = 1.0,
+    action_bounds: tuple[ArrayLike, ArrayLike] | None = None,
 ) -> tuple[PPOParams, optax.OptState, LossInfo]:
     """The SGD phase: ``num_epochs`` shuffled passes of ``num_minibatches`` steps (nested ``lax.scan``).
 
@@ -501,6 +550,8 @@ def ppo_update(
       config: hyperparameters.
       lr_scale: ``()`` multiplier of the learning rate (Adam's step is linear
         in it), for annealing.
+      action_bounds: ``(action_low, action_high)`` for the loss's bound term
+        (``ppo_loss``); None: no bound term.
 
     Returns:
       ``(params, opt_state, LossInfo)``, the info averaged over all steps.
@@ -520,7 +571,7 @@ def ppo_update(
 
         def _minibatch(carry: _SGDCarry, minibatch: UpdateBatch):
             """One clipped gradient step."""
-            grads, info = grad_fn(carry.params, minibatch, config)
+            grads, info = grad_fn(carry.params, minibatch, config, action_bounds)
             updates, opt_state = optimizer.update(grads, carry.opt_state, carry.params)
             updates = jax.tree.map(lambda u: (lr_scale * u).astype(u.dtype), updates)
             return _SGDCarry(optax.apply_updates(carry.params, updates), opt_state), info
@@ -536,17 +587,26 @@ def ppo_update(
 # ---------------------------------------------------------------------------
 
 
-def ppo_init(key: jax.Array, config: PPOConfig, obs_dim: int, action_dim: int) -> PPOState:
+def ppo_init(
+    key: jax.Array, config: PPOConfig, obs_dim: int, action_dim: int, angle_dims: Sequence[int] = ()
+) -> PPOState:
     """Fresh policy and value networks, optimizer state and identity normalizer.
 
     Args:
       key: PRNG key.
-      config: hyperparameters (``hidden_sizes``, ``init_log_std`` and the optimizer are used).
+      config: hyperparameters (``hidden_sizes``, ``init_log_std``,
+        ``angle_features`` and the optimizer are used).
       obs_dim: ``D``, the size of the states the policy reads.
       action_dim: ``A``.
+      angle_dims: the coordinates of those states that are angles; with
+        ``config.angle_features`` both networks see them as ``(sin, cos)``.
 
     Returns:
       a ``PPOState``.
+
+    Raises:
+      ValueError: bad sizes or ``angle_dims``, or angle features together with
+        ``normalize_observations`` (which would standardize the angles first).
 
     >>> import jax
     >>> state = ppo_init(jax.random.key(0), PPOConfig(), obs_dim=2, action_dim=1)
@@ -555,10 +615,17 @@ def ppo_init(key: jax.Array, config: PPOConfig, obs_dim: int, action_dim: int) -
     """
     for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim)):
         checks.positive_int(name, value)
+    angles = models.check_angle_dims(angle_dims, obs_dim) if config.angle_features else ()
+    if angles and config.normalize_observations:
+        raise ValueError(
+            "PPOConfig.angle_features with normalize_observations would standardize the angle coordinates "
+            f"{angles} before their (sin, cos); turn one of them off"
+        )
     key_policy, key_value = jax.random.split(key)
     dummy = jnp.zeros((obs_dim,))
-    policy = models.GaussianPolicy(action_dim, tuple(config.hidden_sizes), config.init_log_std).init(key_policy, dummy)
-    value = models.ValueNetwork(tuple(config.hidden_sizes)).init(key_value, dummy)
+    policy_module = models.GaussianPolicy(action_dim, tuple(config.hidden_sizes), config.init_log_std, angles)
+    policy = policy_module.init(key_policy, dummy)
+    value = models.ValueNetwork(tuple(config.hidden_sizes), angles).init(key_value, dummy)
     params = PPOParams(policy, value)
     return PPOState(params, _optimizer(config).init(params), running_stats_init(obs_dim))
 
@@ -630,7 +697,9 @@ def ppo_train(key: jax.Array, state: PPOState, mdp: ModelMDP, config: PPOConfig)
         env, traj = collect_rollout(key_rollout, ppo.params, ppo.normalizer, carry.env, mdp, config.rollout_length)
         batch = _update_batch(ppo.params, ppo.normalizer, traj, env, config)
         lr_scale = 1.0 - index / config.num_updates if config.anneal_lr else jnp.ones(())
-        params, opt_state, loss = ppo_update(key_sgd, ppo.params, ppo.opt_state, batch, config, lr_scale)
+        params, opt_state, loss = ppo_update(
+            key_sgd, ppo.params, ppo.opt_state, batch, config, lr_scale, (mdp.action_low, mdp.action_high)
+        )
         normalizer = ppo.normalizer
         if config.normalize_observations:
             normalizer = running_stats_update(normalizer, traj.states)

@@ -78,6 +78,34 @@ def estimation_error(learner: ModelLearner, evals: Execution) -> jax.Array:
     return jnp.mean((evals.beliefs - evals.states) ** 2)
 
 
+def policy_std(policy: ppo.PPOState) -> jax.Array:
+    """The policy's mean standard deviation over action dimensions, ``mean(exp(log_std))``."""
+    return jnp.mean(jnp.exp(policy.params.policy["params"]["log_std"]))
+
+
+def heldout_reward_error(env, learner: ModelLearner, model, evals: Execution) -> jax.Array:
+    """Mean squared error of the learned reward on ``evals``' true transitions (NaN: known reward or no state space).
+
+    The evaluation episodes run after the model learned and never enter the
+    replay buffer, so this is the reward model's held-out error.
+    """
+    if env.reward_known or not learner.estimates_state:
+        return jnp.asarray(jnp.nan, evals.rewards.dtype)
+    reward = jax.vmap(jax.vmap(learner.reward(model)))
+    predicted = reward(evals.states[:, :-1], evals.actions, evals.states[:, 1:])
+    return jnp.mean((predicted - evals.rewards) ** 2)
+
+
+def action_diagnostics(env, evals: Execution) -> tuple[jax.Array, jax.Array]:
+    """``(mean |a|, fraction of action entries at a bound)`` of the applied (clipped) actions of ``evals``."""
+    shape = evals.actions.shape
+    low = jnp.broadcast_to(jnp.asarray(env.action_low, evals.actions.dtype), shape)
+    high = jnp.broadcast_to(jnp.asarray(env.action_high, evals.actions.dtype), shape)
+    tol = 1e-6 * jnp.maximum(high - low, 1.0)
+    at_bound = (evals.actions <= low + tol) | (evals.actions >= high - tol)
+    return jnp.mean(jnp.abs(evals.actions)), jnp.mean(at_bound.astype(evals.actions.dtype))
+
+
 def _learn_and_optimize(key_model, key_ppo, learner: ModelLearner, config: TrainConfig, state: TrainState, buf):
     """``model_steps`` model-learning steps on buffer batches and PPO in the learned model, as ``policy_updates`` says.
 
@@ -136,7 +164,7 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
     def init(key: jax.Array) -> TrainState:
         key_model, key_policy, key_state = jax.random.split(key, 3)
         model_state = learner.init(key_model)
-        policy_state = ppo.ppo_init(key_policy, config.ppo, learner.policy_dim, env.action_dim)
+        policy_state = ppo.ppo_init(key_policy, config.ppo, learner.policy_dim, env.action_dim, learner.policy_angle_dims)
         # Only the trajectory's shapes are needed: trace one episode, do not run it.
         shapes = jax.eval_shape(lambda: episodes(key, TrainState(model_state, policy_state, None, key, 0), 1, None))
         example = TaskTrajectory(*(jnp.zeros(x.shape[1:], x.dtype) for x in shapes.trajectory()))
@@ -152,6 +180,7 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
         model_state, policy_state, infos, ppo_info = _learn_and_optimize(key_model, key_ppo, learner, config, state, buf)
         new_state = TrainState(model_state, policy_state, buf, key, state.outer_step + 1)
         evals = episodes(key_eval, new_state, config.eval_episodes, None)
+        abs_action, saturation = action_diagnostics(env, evals)
         metrics = Metrics(
             env_steps=(new_state.outer_step * config.trajectories_per_step * horizon).astype(jnp.int32),
             eval_return=jnp.mean(jnp.sum(evals.rewards, axis=-1)),
@@ -162,6 +191,11 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
             ppo_return=jnp.nanmean(ppo_info.episode_return[-5:]),
             num_dropped=jnp.sum(infos.num_dropped),
             num_gated=jnp.sum(infos.num_gated),
+            heldout_model_error=learner.model_error(model_state, evals.trajectory()),
+            heldout_reward_error=heldout_reward_error(env, learner, model_state, evals),
+            action_std=policy_std(policy_state),
+            eval_abs_action=abs_action,
+            eval_saturation=saturation,
         )
         return new_state, metrics
 

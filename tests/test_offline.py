@@ -216,11 +216,11 @@ def test_a_config_field_added_since_a_run_at_its_default_resumes_it():
     from embrl_jax.train import TrainConfig
 
     config = TrainConfig(method="p-embrl")
-    earlier = repr(config).replace("angle_features=False, ", "")  # the repr before EMConfig had the field
+    earlier = repr(config).replace("action_bound_coef=0.0, ", "")  # the repr before PPOConfig had the field
     assert earlier != repr(config)
     assert table3.config_text(config, earlier) == earlier
     assert table3.config_text(config, repr(config)) == repr(config)
-    for changed in (dataclasses.replace(config, em=dataclasses.replace(config.em, angle_features=True)),
+    for changed in (dataclasses.replace(config, ppo=dataclasses.replace(config.ppo, action_bound_coef=1.0)),
                     dataclasses.replace(config, batch_size=8)):  # fmt: skip
         assert table3.config_text(changed, earlier) != earlier
 

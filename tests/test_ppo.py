@@ -14,6 +14,7 @@ from embrl_jax import GaussianSSM, models, ppo
 from embrl_jax.mdp import ModelMDP, env_reset, mdp_from_ssm
 from embrl_jax.ppo import (
     PPOConfig,
+    action_bound_loss,
     RunningStats,
     collect_rollout,
     episode_returns,
@@ -110,6 +111,56 @@ def test_value_loss_hand_computed():
     np.testing.assert_allclose(value_loss(new, old, target, math.inf), 0.5 * np.mean((new - target) ** 2), rtol=1e-6)
 
 
+def test_action_bound_loss_matches_numpy():
+    rng = np.random.default_rng(0)
+    mean = rng.normal(0.0, 3.0, (7, 2))
+    low, high = np.array([-1.0, 0.0]), np.array([1.0, 4.0])
+    half = (high - low) / 2
+    excess = (np.maximum(mean - high, 0) + np.maximum(low - mean, 0)) / half
+    np.testing.assert_allclose(action_bound_loss(mean, low, high), np.mean(np.sum(excess**2, -1)), rtol=1e-6)
+    # Inside the box the term and its gradient are exactly zero.
+    inside = np.clip(mean, low, high)
+    assert float(action_bound_loss(inside, low, high)) == 0.0
+    np.testing.assert_array_equal(jax.grad(lambda m: action_bound_loss(m, low, high))(jnp.asarray(inside)), 0.0)
+
+
+def _flat_reward_mdp() -> ModelMDP:
+    """A 1-state MDP whose reward ignores the action: the clipped objective gives the policy no gradient."""
+    return ModelMDP(
+        init_fn=lambda key: jnp.zeros(1),
+        step_fn=lambda key, s, a: s,
+        reward_fn=lambda s, a, s_next: jnp.zeros(()),
+        terminal_fn=lambda s: jnp.asarray(False),
+        horizon=8,
+        action_low=-jnp.ones(1),
+        action_high=jnp.ones(1),
+    )
+
+
+def test_action_bound_penalty_brings_a_saturated_mean_back_into_the_box():
+    # The policy's mean starts at 5, far outside [-1, 1]: every sample is clipped to 1 and the flat
+    # reward gives zero advantages. Without the penalty nothing moves the mean; with it, PPO pulls
+    # the mean back to the box.
+    mdp = _flat_reward_mdp()
+
+    def train(coef):
+        config = _small_config(num_updates=50, action_bound_coef=coef, init_log_std=-1.0, learning_rate=3e-2)
+        state = ppo_init(jax.random.PRNGKey(0), config, obs_dim=1, action_dim=1)
+        bias = state.params.policy["params"]["mean"]["bias"]
+        policy = jax.tree.map(lambda x: x, state.params.policy)
+        policy["params"]["mean"]["bias"] = bias + 5.0
+        state = state._replace(params=state.params._replace(policy=policy))
+        state, info = jax.jit(lambda k, s: ppo_train(k, s, mdp, config))(jax.random.PRNGKey(1), state)
+        return float(policy_action(state, jnp.zeros(1))[0]), np.asarray(info.bound_loss)
+
+    mean_off, bound_off = train(0.0)
+    mean_on, bound_on = train(1.0)
+    assert abs(mean_off - 5.0) < 1e-3
+    assert bound_off[0] > 15.0  # the diagnostic reports the excess even when it is not optimized
+    assert mean_on < 1.1, mean_on
+    assert bound_on[-1] < 1e-2 * bound_on[0]
+
+
 # ---------------------------------------------------------------------------
 # Observation normalization
 # ---------------------------------------------------------------------------
@@ -162,6 +213,7 @@ def test_normalizer_identity_before_data_and_clips_outliers():
         ("value_clip_eps", -1.0),
         ("vf_coef", math.nan),
         ("ent_coef", -0.01),
+        ("action_bound_coef", -1.0),
         ("max_grad_norm", 0.0),
         ("hidden_sizes", ()),
         ("hidden_sizes", [64, 64]),
@@ -494,3 +546,35 @@ def test_orthogonal_init_matches_flax_without_lapack(shape):
     jaxpr = str(jax.make_jaxpr(init)(jax.random.split(key, 2)))
     primitives = set(re.findall(r"= (\w+)\[", jaxpr)) | set(re.findall(r"= (\w+) ", jaxpr))
     assert not primitives & {"qr", "geqrf", "householder_product"}, primitives
+
+
+def test_angle_features_make_policy_and_critic_periodic_and_survive_training():
+    config = _small_config(angle_features=True)
+    state = ppo_init(jax.random.PRNGKey(0), config, obs_dim=3, action_dim=1, angle_dims=(2,))
+    assert models.input_dim(state.params.policy) == 3
+    assert models.angle_dims_of(state.params.policy) == (2,) == models.angle_dims_of(state.params.value)
+    x = jnp.array([[0.3, -0.2, 0.7], [1.0, 0.5, -2.0]])
+    shifted = x.at[:, 2].add(2 * np.pi * np.array([3.0, -5.0]))
+    np.testing.assert_allclose(policy_action(state, shifted), policy_action(state, x), atol=1e-5)
+    value = lambda s, o: models.value_net(s.params.value).apply(s.params.value, o)
+    np.testing.assert_allclose(value(state, shifted), value(state, x), atol=1e-5)
+    # Without the switch the same dims are ignored: a plain MLP, not periodic.
+    plain = ppo_init(jax.random.PRNGKey(0), _small_config(), obs_dim=3, action_dim=1, angle_dims=(2,))
+    assert models.angle_dims_of(plain.params.policy) == ()
+    assert not np.allclose(policy_action(plain, shifted), policy_action(plain, x), atol=1e-5)
+    # PPO trains through the embedding (the networks move, the markers stay 0).
+    mdp = _flat_reward_mdp()
+    mdp = mdp._replace(init_fn=lambda key: jax.random.normal(key, (3,)), reward_fn=lambda s, a, s2: -jnp.sum(a**2))
+    trained, _ = jax.jit(lambda k, s: ppo_train(k, s, mdp, config))(jax.random.PRNGKey(1), state)
+    before, after = state.params.policy["params"], trained.params.policy["params"]
+    assert float(after["angle_2"]) == 0.0
+    assert not np.allclose(after["hidden_0"]["kernel"], before["hidden_0"]["kernel"])
+    np.testing.assert_allclose(policy_action(trained, shifted), policy_action(trained, x), atol=1e-5)
+
+
+def test_angle_features_reject_bad_dims_and_observation_normalization():
+    with pytest.raises(ValueError, match="angle_dims"):
+        ppo_init(jax.random.PRNGKey(0), _small_config(angle_features=True), obs_dim=2, action_dim=1, angle_dims=(2,))
+    with pytest.raises(ValueError, match="normalize_observations"):
+        config = _small_config(angle_features=True, normalize_observations=True)
+        ppo_init(jax.random.PRNGKey(0), config, obs_dim=2, action_dim=1, angle_dims=(0,))

@@ -61,7 +61,38 @@ def test_one_compilation_and_determinism(p_embrl):
     np.testing.assert_array_equal(np.asarray(metrics.env_steps), [20, 40])
     for name in Metrics._fields:
         value = np.asarray(getattr(metrics, name))
-        assert np.all(np.isfinite(value)), name
+        # pendulum's reward is known: no learned reward, so no reward error
+        assert np.all(np.isnan(value) if name == "heldout_reward_error" else np.isfinite(value)), name
+    log_std = np.asarray(state.policy.params.policy["params"]["log_std"])
+    np.testing.assert_allclose(metrics.action_std[-1], np.mean(np.exp(log_std)), rtol=1e-6)
+    assert np.all((0 <= metrics.eval_saturation) & (metrics.eval_saturation <= 1))
+    assert np.all((0 <= metrics.eval_abs_action) & (metrics.eval_abs_action <= 1))  # pendulum's box is [-1, 1]
+
+
+def test_heldout_diagnostics_match_numpy():
+    # A learned reward (lidar_nav) and a policy pushed against the box: the reward error is the
+    # mean squared error of the reward model on the episodes' true transitions, the saturation the
+    # fraction of action entries at a bound.
+    from embrl_jax import models
+    from embrl_jax.rollout import Execution
+    from embrl_jax.train import action_diagnostics, heldout_reward_error
+
+    env = envs.make("lidar_nav", horizon=5)
+    learner = make_learner(env, dataclasses.replace(TINY, method="tsr"))
+    model = learner.init(jax.random.key(0))
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(2, 6, 3)).astype(np.float32)
+    actions = np.clip(rng.normal(0, 2, size=(2, 5, 2)), -1, 1).astype(np.float32)
+    rewards = rng.normal(size=(2, 5)).astype(np.float32)
+    evals = Execution(states, np.zeros((2, 6, 16), np.float32), actions, rewards, states)
+    reward = models.reward_fn(model.reward)
+    predicted = np.array([[reward(states[b, t], actions[b, t], states[b, t + 1]) for t in range(5)] for b in range(2)])
+    np.testing.assert_allclose(heldout_reward_error(env, learner, model, evals), np.mean((predicted - rewards) ** 2),
+                               rtol=1e-5)
+    abs_action, saturation = action_diagnostics(env, evals)
+    np.testing.assert_allclose(abs_action, np.mean(np.abs(actions)), rtol=1e-6)
+    np.testing.assert_allclose(saturation, np.mean(np.abs(actions) == 1.0), rtol=1e-6)
+    assert 0.2 < float(saturation) < 0.8  # the case has both saturated and free entries
 
 
 @pytest.mark.slow

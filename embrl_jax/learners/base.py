@@ -61,6 +61,8 @@ class ModelLearner(NamedTuple):
     model_error: Callable[[ModelState, TaskTrajectory], jax.Array]  # one-step error on true states (NaN: n/a)
     policy_dim: int  # X
     estimates_state: bool  # whether the filter's summary estimates the true state (estimation error is defined)
+    # the coordinates of the policy's input that are angles (the networks embed them under PPOConfig.angle_features)
+    policy_angle_dims: tuple[int, ...] = ()
 
 
 def info_from_em(info: em.EMInfo) -> LearnInfo:
@@ -133,6 +135,7 @@ def state_space_learner(
         model_error=state_model_error,
         policy_dim=int(env.state_dim),
         estimates_state=True,
+        policy_angle_dims=tuple(getattr(env, "angle_dims", ())),
     )
 
 

@@ -57,4 +57,5 @@ def learner(env, ssm: GaussianSSM, execution: Callable[[GaussianSSM], online.Onl
         model_error=lambda state, data: _one_step_error(ssm, data),
         policy_dim=int(env.state_dim),
         estimates_state=True,
+        policy_angle_dims=tuple(getattr(env, "angle_dims", ())),
     )

@@ -173,4 +173,5 @@ def observation_regression(env, em_config: em.EMConfig) -> base.ModelLearner:
         model_error=base.state_model_error if is_state else base.no_model_error,
         policy_dim=dim,
         estimates_state=is_state,
+        policy_angle_dims=observation_angle_dims(env),
     )

@@ -349,4 +349,6 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
         model_error=base.no_model_error,
         policy_dim=policy_dim,
         estimates_state=False,
+        # the policy reads [h, c, o]: the observation's angles sit after the LSTM state
+        policy_angle_dims=tuple(2 * cell_size + i for i in regression.observation_angle_dims(env)),
     )
