@@ -86,6 +86,24 @@ needs are the filter's own propagation means, which the filter returns with
 on every particle a second time. ``trace_ancestors`` follows the genealogy of
 ``M`` terminal particles drawn by weight.
 
+Gradients: ``jax.grad`` of ``log_likelihood`` with respect to the model's
+parameters. The particles are reparameterized (``s' = f(s^a) + Q^{1/2}
+eps``), so gradients flow through ``f``, ``Q^{1/2}``, ``g`` and ``R``; the
+ancestor indices are discrete and carry none. Resampling by itself would
+then drop the dependence of the selection on the weights, and the gradient
+is biased by a term that does not shrink with ``N`` (on a 2-state
+linear-Gaussian model, T = 50, N = 1024, it was -42.9 against the exact
+score -9.34). With ``stop_gradient_resampling`` (the default) a resampled
+particle keeps its ancestor's weight as ``w / stop_gradient(w)`` -- 1 in
+value, the weight's gradient in the backward pass (Scibior & Wood, 2021,
+"Differentiable particle filtering without modifying the forward pass") --
+and the gradient becomes ``sum_i w_T^i sum_t grad log p(o_t | s_t^{(i)})``
+along each final particle's ancestral path (the reparameterized path's
+``s_t`` depending on the parameters through ``f`` and ``Q``): the
+path-space Fisher-identity estimate of the score, consistent as ``N`` grows
+(with the ``O(1/N)`` bias and the path degeneracy of any filter-based path
+estimate). The forward pass is the same, bit for bit.
+
 Batching: particles are vectorized inside; batch trajectories with
 ``jax.vmap`` (keys, observations and actions along a leading ``B`` axis).
 
@@ -297,14 +315,25 @@ def _propagate(key, ssm: GaussianSSM, particles, ancestors, action) -> tuple[jax
     return means[ancestors] + linalg.mm(noise, chol_q.T), means
 
 
-def _select_ancestors(key, log_weights, scheme: str, ess_threshold: float):
-    """Resampling decision: returns ``(ancestors (N,), prior log v (N,), resampled ())``."""
+def _select_ancestors(key, log_weights, scheme: str, ess_threshold: float, stop_gradient: bool = True):
+    """Resampling decision: returns ``(ancestors (N,), prior log v (N,), resampled ())``.
+
+    With ``stop_gradient`` a resampled particle's ``log v^i = -log N + log
+    w^{a^i} - stop_gradient(log w^{a^i})``: the same value (the difference is
+    exactly 0; a non-finite ``log w`` adds nothing), and the gradient of the
+    ancestor's log-weight (module docstring, gradients).
+    """
     num = log_weights.shape[0]
     identity = jnp.arange(num, dtype=jnp.int32)
     if ess_threshold == 0.0:
         return identity, log_weights, jnp.asarray(False)
-    indices = resampling_lib.resample(key, log_weights, num, scheme)
+    indices = resampling_lib.resample(key, jax.lax.stop_gradient(log_weights), num, scheme)
     uniform = resampling_lib.uniform_log_weights(num, log_weights.dtype)
+    if stop_gradient:
+        chosen = log_weights[indices]
+        finite = jnp.isfinite(chosen)
+        safe = jnp.where(finite, chosen, 0.0)
+        uniform = uniform + jnp.where(finite, safe - jax.lax.stop_gradient(safe), 0.0)
     if ess_threshold >= 1.0:
         return indices, uniform, jnp.asarray(True)
     # Under vmap a lax.cond would run both branches anyway; a select is simpler.
@@ -354,11 +383,12 @@ def _pf_step(
     ess_threshold,
     observation_log_prob,
     outlier_threshold=None,
+    stop_gradient_resampling=True,
 ) -> _StepOut:
     """Resample, propagate, gate, reweight: the single step shared by the online and offline filters."""
     key_resample, key_propagate = jax.random.split(key)
     ancestors, prior_log_weights, resampled = _select_ancestors(
-        key_resample, belief.log_weights, scheme, ess_threshold
+        key_resample, belief.log_weights, scheme, ess_threshold, stop_gradient_resampling
     )
     particles, means = _propagate(key_propagate, ssm, belief.particles, ancestors, action)
     observation, gated = _gate(ssm, particles, prior_log_weights, observation, outlier_threshold)
@@ -395,6 +425,7 @@ def bootstrap_particle_filter(
     observation_log_prob: ObservationLogProb | None = None,
     outlier_threshold: float | None = None,
     keep_transition_means: bool = False,
+    stop_gradient_resampling: bool = True,
 ) -> ParticleFilterResult:
     """Runs a bootstrap particle filter over a trajectory (one ``lax.scan``).
 
@@ -425,6 +456,11 @@ def bootstrap_particle_filter(
         computed for every particle (about the memory of ``particles``), so
         that ``backward_simulation_smoother`` need not evaluate ``f`` on the
         particles again. False leaves the field ``None``.
+      stop_gradient_resampling: static; True (the default) makes
+        ``jax.grad`` of ``log_likelihood`` a consistent estimate of the score
+        ``d log p(o | a) / d theta`` (module docstring, gradients) with the
+        same forward pass; False lets gradients flow only through the
+        resampled particles, which is biased and does not improve with ``N``.
 
     Returns:
       ``ParticleFilterResult`` with ``particles (T+1, N, D)``, normalized
@@ -453,6 +489,7 @@ def bootstrap_particle_filter(
     ess_threshold = _check_filter_options(resampling, ess_threshold, observation_log_prob)
     outlier_threshold = _check_outlier_threshold(outlier_threshold, observation_log_prob)
     keep_transition_means = checks.boolean("keep_transition_means", keep_transition_means)
+    stop_gradient_resampling = checks.boolean("stop_gradient_resampling", stop_gradient_resampling)
     custom = observation_log_prob is not None
     check_trajectory(ssm, observations, actions, check_observation=not custom,
                      allow_infinite=outlier_threshold is not None)
@@ -466,7 +503,7 @@ def bootstrap_particle_filter(
     key_init, key_steps = jax.random.split(key)
     first = _pf_initial(key_init, ssm, observations[0], num_particles, observation_log_prob, outlier_threshold)
     step_keys = jax.random.split(key_steps, actions.shape[0])
-    options = (resampling, ess_threshold, observation_log_prob, outlier_threshold)
+    options = (resampling, ess_threshold, observation_log_prob, outlier_threshold, stop_gradient_resampling)
 
     def _step(belief: ParticleBelief, inputs):
         """Advances the weighted particles from t to t+1."""
@@ -564,6 +601,7 @@ def pf_step(
     ess_threshold: float = 1.0,
     observation_log_prob: ObservationLogProb | None = None,
     outlier_threshold: float | None = None,
+    stop_gradient_resampling: bool = True,
 ) -> ParticleBelief:
     """Advances a particle belief by one action and one observation.
 
@@ -585,6 +623,7 @@ def pf_step(
       outlier_threshold: ``None`` or the outlier gate's threshold (see
         ``bootstrap_particle_filter``); a gated step only resamples and
         propagates.
+      stop_gradient_resampling: static (see ``bootstrap_particle_filter``).
 
     Returns:
       the belief at ``t + 1``.
@@ -614,7 +653,8 @@ def pf_step(
     if custom:
         _check_log_prob_output(observation_log_prob, ssm.state_dim, dtype, observation)
     belief = ParticleBelief(jnp.asarray(belief.particles, dtype), jnp.asarray(belief.log_weights, dtype))
-    options = (resampling, ess_threshold, observation_log_prob, outlier_threshold)
+    stop_gradient_resampling = checks.boolean("stop_gradient_resampling", stop_gradient_resampling)
+    options = (resampling, ess_threshold, observation_log_prob, outlier_threshold, stop_gradient_resampling)
     out = _pf_step(key, ssm, belief, jnp.asarray(action), observation, *options)
     return out.belief
 
