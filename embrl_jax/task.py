@@ -93,22 +93,15 @@ class POMDP(Protocol):
         ...
 
 
-_REQUIRED = (
-    "state_dim",
-    "obs_dim",
-    "action_dim",
-    "horizon",
-    "action_low",
-    "action_high",
-    "reward_known",
-    "init",
-    "transition",
-    "observe",
-    "reward",
-    "terminal",
-    "observation_fn",
-    "true_ssm",
-)
+def _protocol_members(protocol: type) -> tuple[str, ...]:
+    """Every attribute (annotation) and method a protocol class declares."""
+    names = set(protocol.__annotations__)
+    names |= {name for name, value in vars(protocol).items() if callable(value) and not name.startswith("_")}
+    return tuple(sorted(names))
+
+
+# What check_task requires: the protocol itself, so the two cannot disagree.
+_REQUIRED = _protocol_members(POMDP)
 
 
 class TaskTrajectory(NamedTuple):
@@ -128,10 +121,14 @@ def obs_shape(env: POMDP) -> tuple[int, ...]:
 def check_task(env: POMDP) -> None:
     """Raises ``ValueError`` naming the problem when ``env`` does not implement ``POMDP``.
 
-    Checks that the attributes exist, that the action bounds have shape
-    ``(A,)`` with ``low <= high``, and, by ``jax.eval_shape`` (nothing is
-    computed), that ``init``, ``transition``, ``observe`` and ``reward`` return
-    the declared shapes.
+    Checks that every attribute and method ``POMDP`` declares exists (all
+    missing ones are named), that the action bounds have shape ``(A,)`` with
+    ``low <= high``, that ``init_mean`` is ``(D,)`` and ``init_cov`` ``(D,
+    D)`` (and, for a Gaussian observation model, ``observation_cov`` ``(O,
+    O)``), and, by ``jax.eval_shape`` (nothing is computed), that ``init``,
+    ``transition``, ``observe``, ``reward`` and ``observation_fn`` return the
+    declared shapes (``observation_fn`` ``(O,)`` for a Gaussian observation
+    model) and ``true_ssm()`` a ``GaussianSSM``.
 
     Args:
       env: the task.
@@ -148,6 +145,15 @@ def check_task(env: POMDP) -> None:
         raise ValueError("action_low must be <= action_high elementwise")
     if int(env.horizon) < 1:
         raise ValueError(f"horizon must be >= 1, got {env.horizon}")
+    covs = [("init_mean", (dim,)), ("init_cov", (dim, dim))]
+    if env.observation_log_prob is None:
+        covs.append(("observation_cov", (int(env.obs_dim),) * 2))
+    for name, want in covs:
+        shape = tuple(np.shape(getattr(env, name)))
+        if shape != want:
+            raise ValueError(f"{type(env).__name__}.{name} must have shape {want}, got {shape}")
+    if not isinstance(env.true_ssm(), GaussianSSM):
+        raise ValueError(f"{type(env).__name__}.true_ssm() must return a GaussianSSM, got {type(env.true_ssm()).__name__}")
     key = jax.eval_shape(lambda: jax.random.key(0))
     dtype = jnp.result_type(float)
     state = jax.ShapeDtypeStruct((dim,), dtype)
@@ -158,6 +164,8 @@ def check_task(env: POMDP) -> None:
         ("observe(key, s)", jax.eval_shape(env.observe, key, state), obs_shape(env)),
         ("reward(s, a, s')", jax.eval_shape(env.reward, state, action, state), ()),
     )
+    if env.observation_log_prob is None:  # a custom density's observation_fn may be anything
+        checks += (("observation_fn(s)", jax.eval_shape(env.observation_fn, state), (int(env.obs_dim),)),)
     for what, out, want in checks:
         if tuple(out.shape) != want:
             raise ValueError(f"{type(env).__name__}.{what} must return shape {want}, got {tuple(out.shape)}")

@@ -83,6 +83,35 @@ def test_check_task_names_missing_parts():
         check_task(NotATask())
 
 
+def test_check_task_requires_every_part_the_protocol_declares():
+    """A task without the known initial distribution, R or the density slot is refused, each part named."""
+    from embrl_jax.task import POMDP
+
+    pendulum = envs.make("pendulum")
+    declared = set(POMDP.__annotations__) | {"init", "transition", "observe", "reward", "terminal", "observation_fn"}
+    dropped = ("init_mean", "init_cov", "observation_cov", "observation_log_prob")
+
+    class Partial:
+        def __getattr__(self, name):
+            if name in dropped or name not in declared | {"true_ssm"}:
+                raise AttributeError(name)
+            return getattr(pendulum, name)
+
+    with pytest.raises(ValueError, match="missing") as err:
+        check_task(Partial())
+    for name in dropped:
+        assert repr(name) in str(err.value)
+
+    class WrongCov(Partial):
+        def __getattr__(self, name):
+            if name == "init_cov":
+                return jnp.eye(3)
+            return getattr(pendulum, name)
+
+    with pytest.raises(ValueError, match=r"init_cov must have shape \(2, 2\), got \(3, 3\)"):
+        check_task(WrongCov())
+
+
 def test_cartpole_prior_models_follow_the_paper_table():
     env = envs.make("occluded_cartpole")
     assert (env.cart_mass, env.pole_mass, env.pole_length, env.force_coef) == (1.0, 1.0, 1.0, 10.0)
