@@ -35,6 +35,8 @@ if _CACHE_VARIABLE not in os.environ:
     _CACHE = tempfile.TemporaryDirectory(prefix="embrl-jax-test-cache-")  # removed when the session ends
     os.environ[_CACHE_VARIABLE] = _CACHE.name
 jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VARIABLE])
+# The ``embrl`` command run in subprocesses uses the session's cache too, not the user's.
+os.environ["EMBRL_JAX_COMPILATION_CACHE"] = os.environ[_CACHE_VARIABLE]
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 

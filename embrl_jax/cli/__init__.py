@@ -28,6 +28,17 @@ under DIR/<method>/ and draws DIR/curve.png; ``plot`` redraws curves from
 run folders; ``eval`` restores a run's latest checkpoint and evaluates its
 deterministic policy through its filter on the true system.
 
+Compilation is most of a short run's time (the default ``embrl train``
+compiles for tens of seconds on a 2-core CPU). ``train``, ``compare`` and
+``eval`` turn on JAX's persistent compilation cache, so a second run of the
+same program loads the compiled executable instead: in
+``--compilation-cache DIR`` (default ``$EMBRL_JAX_COMPILATION_CACHE``, else
+``embrl_jax/jax`` under ``$XDG_CACHE_HOME`` or ``~/.cache``; ``none`` turns
+it off; a cache JAX was already given is kept). Library users get the same
+with ``jax.config.update("jax_compilation_cache_dir", DIR)`` before their
+first ``jit``. ``python -m benchmarks.compile`` measures tracing, lowering
+and compiling, cold and warm.
+
 Bad input (an unknown task, method or flag, an invalid setting, a folder
 that already holds a run or cannot be written, a missing, corrupt or
 mismatched checkpoint) exits with code 2 and a one-line message, before any

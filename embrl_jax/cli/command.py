@@ -40,6 +40,7 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0, help="PRNG seed of the evaluation episodes (default: 0)")
     ev.add_argument("--num-devices", type=int, metavar="N", help="shard over the first N devices (default: all)")
     ev.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first (multi-host)")
+    flags.add_cache_flag(ev)
     sub.add_parser("envs", help="list the tasks")
     return parser
 
@@ -192,6 +193,45 @@ def _initialize_distributed() -> None:
     jax.distributed.initialize(**kwargs)
 
 
+CACHE_VARIABLE = "EMBRL_JAX_COMPILATION_CACHE"
+
+
+def default_cache_dir() -> str:
+    """``$EMBRL_JAX_COMPILATION_CACHE``, else ``embrl_jax/jax`` under ``$XDG_CACHE_HOME`` or ``~/.cache``."""
+    if os.environ.get(CACHE_VARIABLE):
+        return os.environ[CACHE_VARIABLE]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "embrl_jax", "jax")
+
+
+def enable_compilation_cache(directory: str | None = None) -> str | None:
+    """Turns on JAX's persistent compilation cache in ``directory``; returns the folder in use, or None.
+
+    A second run of the same program (same task, method, settings, seed
+    count and JAX version) then loads XLA's executable instead of compiling
+    it again; tracing and lowering still run. ``directory`` None is
+    ``default_cache_dir()``; ``"none"`` leaves the cache off. A cache that
+    JAX was already given (``JAX_COMPILATION_CACHE_DIR`` or
+    ``jax.config.update("jax_compilation_cache_dir", ...)``) is kept. A
+    folder that cannot be created leaves the cache off with a note on stderr:
+    the cache only saves time, a run never depends on it.
+    """
+    import jax
+
+    directory = default_cache_dir() if directory is None else directory
+    if directory.strip().lower() in ("none", ""):
+        return None
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    try:
+        os.makedirs(directory, exist_ok=True)
+    except OSError as err:
+        print(f"embrl: note: compilation cache off ({directory}: {err.strerror})", file=sys.stderr)
+        return None
+    jax.config.update("jax_compilation_cache_dir", directory)
+    return directory
+
+
 def main(argv=None) -> int:
     """Runs the command line ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
     from embrl_jax.checkpoint import CheckpointError
@@ -200,6 +240,8 @@ def main(argv=None) -> int:
     try:
         if getattr(args, "distributed", False):
             _initialize_distributed()
+        if args.command in ("train", "compare", "eval"):
+            enable_compilation_cache(args.compilation_cache)
         if args.command == "envs":
             return _envs()
         if args.command == "plot":

@@ -192,6 +192,15 @@ def type_name(hint) -> str:
     return getattr(hint, "__name__", str(hint)).upper()
 
 
+def add_cache_flag(parser) -> None:
+    """``--compilation-cache DIR|none`` (``embrl_jax.cli.command.enable_compilation_cache``)."""
+    parser.add_argument(
+        "--compilation-cache", metavar="DIR",
+        help="JAX's persistent compilation cache; 'none' turns it off (default: $EMBRL_JAX_COMPILATION_CACHE, "
+        "else $XDG_CACHE_HOME/embrl_jax/jax or ~/.cache/embrl_jax/jax)",
+    )  # fmt: skip
+
+
 def add_run_flags(parser: argparse.ArgumentParser, with_method: bool) -> None:
     """Adds the run flags (task, seeds, checkpoints, devices) and one flag per setting to a subcommand's parser."""
     from embrl_jax.train import TrainConfig
@@ -205,6 +214,7 @@ def add_run_flags(parser: argparse.ArgumentParser, with_method: bool) -> None:
     run.add_argument("--keep-checkpoints", type=int, metavar="N", help="checkpoints kept, 0: all (default: 3)")
     run.add_argument("--num-devices", type=int, metavar="N", help="shard over the first N devices (default: all)")
     run.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() first (multi-host)")
+    add_cache_flag(run)
     nested = {f.name: hint for f in dataclasses.fields(TrainConfig)
               if dataclasses.is_dataclass(hint := typing.get_type_hints(TrainConfig)[f.name])}
     docs = {"": _field_docs(TrainConfig), **{name: _field_docs(cls) for name, cls in nested.items()}}
