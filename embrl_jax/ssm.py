@@ -1,6 +1,6 @@
 """Nonlinear Gaussian state-space models.
 
-The model (DESIGN.md conventions)::
+The model (``docs/design.md`` conventions)::
 
     s_0     ~ N(mu0, Sigma0)
     s_{t+1} = f(s_t, a_t) + v_t,   v_t ~ N(0, Q)
@@ -110,7 +110,7 @@ def check_values(name: str, values, allow_infinite: bool = False, allow_nan: boo
 
     Only arrays with a value now are checked (a tracer inside ``jit`` passes):
     the public functions catch a bad array a user hands them, at no cost to a
-    compiled program. A NaN observation means "not observed" (DESIGN.md); an
+    compiled program. A NaN observation means "not observed" (``docs/design.md``); an
     infinite one is a sensor fault, which the filters' ``outlier_threshold``
     treats as missing and which otherwise turns every estimate into NaN.
     """
@@ -179,7 +179,7 @@ def check_trajectory(
 
 
 class Trajectory(NamedTuple):
-    """A sampled trajectory in the DESIGN.md convention."""
+    """A sampled trajectory in the ``docs/design.md`` convention."""
 
     states: jax.Array  # (T+1, D)
     observations: jax.Array  # (T+1, O)

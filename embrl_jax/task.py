@@ -14,7 +14,7 @@ hashable and static under ``jax.jit``) with two faces:
   observation-space baselines), and ``true_ssm()``, the exact ``GaussianSSM``
   of the simulator (used by TSR, by tests and for reference filtering).
 
-In the DESIGN.md convention ``s_{t+1} = f(s_t, clip(a_t)) + v``, ``v ~ N(0,
+In the ``docs/design.md`` convention ``s_{t+1} = f(s_t, clip(a_t)) + v``, ``v ~ N(0,
 Q)``; ``o_t = g(s_t) + w``, ``w ~ N(0, R)``; ``s_0 ~ N(mu0, Sigma0)``, and
 ``true_ssm().transition_fn`` is ``f(s, clip(a))`` exactly, so filtering with
 ``true_ssm()`` is filtering with the true model. A trajectory of length ``T``
@@ -112,7 +112,7 @@ _REQUIRED = (
 
 
 class TaskTrajectory(NamedTuple):
-    """One rollout of a policy on a task, in the DESIGN.md convention."""
+    """One rollout of a policy on a task, in the ``docs/design.md`` convention."""
 
     states: jax.Array  # (T+1, D) true states (simulation only)
     observations: jax.Array  # (T+1, *obs_shape)

@@ -9,7 +9,7 @@ official agent does; stop-gradients keep the parts apart)::
 
 Data come as ``Steps``: step ``t`` of a sequence holds the observation
 ``o_t``, the action taken *before* it (``prev_action``, zero at an episode's
-start) and the reward received on arriving at it (``r_{t-1}`` in DESIGN.md's
+start) and the reward received on arriving at it (``r_{t-1}`` in ``docs/design.md``'s
 convention, zero at the start), plus ``is_first``/``is_last``/``is_terminal``.
 """
 
@@ -343,7 +343,7 @@ def update(key: jax.Array, state: AgentState, steps: Steps, config: DreamerConfi
 def steps_from_episodes(
     observations: jax.Array, actions: jax.Array, rewards: jax.Array
 ) -> Steps:
-    """Converts episodes in DESIGN.md's layout into ``Steps`` of ``T + 1`` steps each.
+    """Converts episodes in ``docs/design.md``'s layout into ``Steps`` of ``T + 1`` steps each.
 
     Args:
       observations: ``(..., T+1, O)``.

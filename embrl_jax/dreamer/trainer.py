@@ -46,7 +46,7 @@ from embrl_jax.task import check_task, obs_shape
 
 
 class Episode(NamedTuple):
-    """One episode as stored in replay (DESIGN.md's layout)."""
+    """One episode as stored in replay (``docs/design.md``'s layout)."""
 
     observations: jax.Array  # (T+1, O)
     actions: jax.Array  # (T, A) the actor's actions (sampled, then clipped to [-1, 1])

@@ -1,6 +1,6 @@
 """Extended Kalman filter and Rauch-Tung-Striebel smoother.
 
-Model (DESIGN.md): ``s_{t+1} = f(s_t, a_t) + v``, ``v ~ N(0, Q)``;
+Model (``docs/design.md``): ``s_{t+1} = f(s_t, a_t) + v``, ``v ~ N(0, Q)``;
 ``o_t = g(s_t) + w``, ``w ~ N(0, R)``; ``s_0 ~ N(mu0, Sigma0)``.
 
 Filter, for ``t = 0..T`` (the prior at ``t = 0`` is ``N(mu0, Sigma0)``)::

@@ -1,6 +1,6 @@
 """Bootstrap particle filter, backward-simulation smoother and ancestor tracing.
 
-Model (DESIGN.md): ``s_{t+1} = f(s_t, a_t) + v``, ``v ~ N(0, Q)``;
+Model (``docs/design.md``): ``s_{t+1} = f(s_t, a_t) + v``, ``v ~ N(0, Q)``;
 ``o_t ~ p(o_t | s_t)`` (by default ``N(g(s_t), R)``); ``s_0 ~ N(mu0, Sigma0)``.
 
 Filter (the bootstrap proposal is the transition), with ``N`` particles and

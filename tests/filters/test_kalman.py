@@ -194,7 +194,7 @@ def test_online_bad_input(lin_ssm):
 
 
 def test_infinite_readings_and_non_finite_actions_are_errors_outside_jit(lin_ssm):
-    # A NaN reading is "missing" (DESIGN.md); an infinite one is a fault that would
+    # A NaN reading is "missing" (docs/design.md); an infinite one is a fault that would
     # turn every estimate into NaN, so the public functions refuse it unless an
     # outlier_threshold gates it (tests/filters/test_outliers.py runs that case).
     ssm, observations, actions = lin_ssm
