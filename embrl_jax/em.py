@@ -19,7 +19,7 @@ One *model-learning step* takes a batch of B trajectories and runs up to
 ``gated_m_steps`` (the loop on one posterior) are the M-step; the EM
 iterations are a scan over them. All of it is masked ``lax.scan``/``lax.cond``
 (no Python control flow on traced values), so a step jit-compiles once and
-``jax.vmap``s over seeds.
+vmaps over seeds (``jax.vmap``).
 
 Our reading of two points the paper leaves open, both documented in
 ``EMConfig``: gating compares batch means of the per-trajectory ``F`` and

@@ -13,7 +13,7 @@ protocol as one pure function built from the method table
 (``embrl_jax.learners``): the same learner ``step``, ``mdp`` and
 ``online_filter`` as ``make_train``'s loop, and the same inner loop
 (``train``'s model-learning and PPO steps), without data collection. It
-jit-compiles once and ``jax.vmap``s over keys (runs) and datasets.
+jit-compiles once and vmaps (``jax.vmap``) over keys (runs) and datasets.
 
 ``pink_noise`` draws the ``1/f`` action noise of the data-collection policy
 and ``collect_dataset`` runs an open-loop policy ``base + noise`` on the true

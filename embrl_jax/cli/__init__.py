@@ -1,5 +1,7 @@
 """The ``embrl`` command: train, compare, plot and evaluate EMBRL runs.
 
+Usage::
+
     embrl train [--env pendulum] [--method p-embrl] [--seeds 1] [--seed 0] [--out DIR]
                 [--env-arg NAME=VALUE]... [--checkpoint-every 1] [--<setting> VALUE]...
     embrl train --resume DIR [--num-outer-steps N]

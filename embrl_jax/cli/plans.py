@@ -1,4 +1,4 @@
-"""From command-line flags and run folders to checked ``driver.Plan``s.
+"""From command-line flags and run folders to checked plans (``driver.Plan``).
 
 Resolving reads only: bad input (an unknown task or method, an invalid
 setting, a folder that already holds a run or cannot be written, a resume
