@@ -54,6 +54,9 @@ def x64():
 _LONG_FIRST = (
     "tests/test_faults.py",
     "tests/test_learners.py",
+    # Not in that profile: about 100 s in one process on a busy 2-core machine (the site's build and
+    # the guides' examples, the README's not counted).
+    "tests/test_docs.py",
     "tests/test_cli.py",
     "tests/test_ror.py",
     "tests/test_em.py",

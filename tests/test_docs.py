@@ -1,0 +1,232 @@
+"""The documentation: the site builds without warnings, documents the public API, and its examples run.
+
+The site is built as ``python -m sphinx -W -b html docs <folder>`` (warnings
+are errors; nothing is fetched from the network). The build tests are
+skipped when sphinx, myst-parser or furo is missing: they are the ``docs``
+extra, which the ``test`` extra includes.
+
+Examples. Every fenced code block whose info string is exactly ``python``,
+in ``README.md`` and in the Markdown pages under ``docs/``, is an example and
+runs. The blocks of one page run in order in one fresh interpreter and share
+one namespace (a block may use the names of the blocks above it), with the
+repository root as the working directory and first on ``sys.path``; a
+failing block's traceback names the page and the line. A block with any
+other info string is shown and not run: ``text`` for output, pseudo-code and
+signatures, ``bash`` for shell commands, ``py`` for Python that is not meant
+to run on its own (an abridged excerpt). Keep examples tiny (short horizons,
+few particles, one outer step) so that a page runs in seconds on a CPU.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import inspect
+import json
+import os
+import pathlib
+import pkgutil
+import re
+import subprocess
+import sys
+import textwrap
+import zlib
+from typing import NamedTuple
+
+import pytest
+
+import embrl_jax
+import envs
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+DOCS = ROOT / "docs"
+PACKAGES = (embrl_jax, envs)
+# The page of each package that lists (links or documents) every name of its __all__.
+PACKAGE_PAGES = {"embrl_jax": "api/embrl_jax.html", "envs": "api/envs.html"}
+_FENCE = re.compile(r"^(?P<indent>[ \t]*)(?P<fence>`{3,}|~{3,})(?P<info>.*)$")
+
+
+class Block(NamedTuple):
+    """A fenced code block: its page, the line of its first code line, its info string and code."""
+
+    path: str
+    line: int
+    info: str
+    code: str
+
+
+def fenced_blocks(text: str, path: str) -> list[Block]:
+    """The fenced code blocks of a Markdown text, nested fences kept inside the block that holds them."""
+    blocks, lines, i = [], text.splitlines(), 0
+    while i < len(lines):
+        opening = _FENCE.match(lines[i])
+        if not opening:
+            i += 1
+            continue
+        indent, fence, info = opening["indent"], opening["fence"], opening["info"].strip()
+        closing = re.compile(rf"^[ \t]*{re.escape(fence[0])}{{{len(fence)},}}[ \t]*$")
+        end = i + 1
+        while end < len(lines) and not closing.match(lines[end]):
+            end += 1
+        body = [line[len(indent):] if line.startswith(indent) else line for line in lines[i + 1 : end]]
+        blocks.append(Block(path, i + 2, info, textwrap.dedent("\n".join(body))))
+        i = end + 1
+    return blocks
+
+
+def _pages() -> list[pathlib.Path]:
+    pages = [ROOT / "README.md", *sorted(DOCS.rglob("*.md"))]
+    return [page for page in pages if "_build" not in page.relative_to(ROOT).parts]
+
+
+def _examples() -> dict[str, list[Block]]:
+    """Each page with examples -> its ``python`` blocks, in order."""
+    found = {}
+    for page in _pages():
+        name = str(page.relative_to(ROOT))
+        blocks = [b for b in fenced_blocks(page.read_text(encoding="utf-8"), name) if b.info == "python"]
+        if blocks:
+            found[name] = blocks
+    return found
+
+
+EXAMPLES = _examples()
+
+# Runs the blocks of one page in one namespace; each is compiled with its page as the file name and
+# padded to its line there, so that a traceback points into the page.
+_RUNNER = """
+import json, sys
+namespace = {"__name__": "__main__"}
+for path, line, code in json.load(sys.stdin):
+    exec(compile("\\n" * (line - 1) + code, path, "exec"), namespace)
+"""
+
+
+def test_fenced_blocks_follow_the_convention():
+    text = (
+        "```python\nx = 1\n```\n"
+        "```text\nnot run\n```\n"
+        "````md\n```python\ninside a longer fence\n```\n````\n"
+        "1. a step:\n\n   ```python\n   y = x + 1\n   ```\n"
+    )
+    blocks = fenced_blocks(text, "page.md")
+    assert [(b.info, b.line) for b in blocks] == [("python", 2), ("text", 5), ("md", 8), ("python", 15)]
+    assert blocks[2].code == "```python\ninside a longer fence\n```"
+    assert blocks[3].code == "y = x + 1"
+
+
+# Seconds a page's examples may take; the guides' take under a minute on 2 CPU cores.
+EXAMPLES_LIMIT = 600
+
+
+@pytest.mark.parametrize("page", sorted(EXAMPLES))
+def test_examples_run(page):
+    blocks = [(b.path, b.line, b.code) for b in EXAMPLES[page]]
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", _RUNNER], input=json.dumps(blocks), cwd=ROOT, env=env,
+            capture_output=True, text=True, timeout=EXAMPLES_LIMIT,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the examples of {page} ran over {EXAMPLES_LIMIT} s: keep them tiny")
+    assert done.returncode == 0, f"an example of {page} failed:\n{done.stderr[-4000:]}"
+
+
+# --------------------------------------------------------------------- the site
+
+
+def _missing_builder() -> str | None:
+    for module in ("sphinx", "myst_parser", "furo"):
+        if importlib.util.find_spec(module) is None:
+            return module
+    return None
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    missing = _missing_builder()
+    if missing:
+        pytest.skip(f"{missing} is not installed (pip install -e '.[docs]'); the documentation is not built")
+    out = tmp_path_factory.mktemp("docs-html")
+    done = subprocess.run(
+        [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-E", "-q", "-b", "html", str(DOCS), str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=900,
+    )
+    return done, out
+
+
+def _inventory(out: pathlib.Path) -> dict[str, str]:
+    """``objects.inv`` as ``{full name: role}`` (format 2: four header lines, then zlib-compressed lines)."""
+    data = (out / "objects.inv").read_bytes()
+    header_end = 0
+    for _ in range(4):
+        header_end = data.index(b"\n", header_end) + 1
+    entries = {}
+    for line in zlib.decompress(data[header_end:]).decode("utf-8").splitlines():
+        match = re.match(r"(.+?)\s+(\S+):(\S+)\s+-?\d+\s+\S+\s+.*$", line)
+        if match and match[2] == "py":
+            entries[match[1]] = match[3]
+    return entries
+
+
+def _resolve(dotted: str):
+    """The object at ``dotted`` (a module path, then attributes), or None."""
+    parts = dotted.split(".")
+    for cut in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:cut]))
+        except ImportError:
+            continue
+        try:
+            for attr in parts[cut:]:
+                obj = getattr(obj, attr)
+        except AttributeError:
+            return None
+        return obj
+    return None
+
+
+def _documented_as(obj, name: str, inventory: dict[str, str]) -> list[str]:
+    """The inventory entries that document ``obj`` (a package's ``name``), wherever they are."""
+    if inspect.ismodule(obj):
+        return [obj.__name__] if inventory.get(obj.__name__) == "module" else []
+    return [full for full, role in inventory.items() if role != "module" and full.rsplit(".", 1)[-1] == name
+            and _resolve(full) is obj]
+
+
+def test_site_builds_without_warnings(site):
+    done, out = site
+    assert done.returncode == 0, f"sphinx-build -W failed:\n{done.stderr[-4000:]}"
+    assert (out / "index.html").exists()
+
+
+@pytest.mark.parametrize("package", PACKAGES, ids=lambda p: p.__name__)
+def test_api_reference_documents_every_exported_name(site, package):
+    done, out = site
+    assert done.returncode == 0, "the build failed (see test_site_builds_without_warnings)"
+    inventory = _inventory(out)
+    page = (out / PACKAGE_PAGES[package.__name__]).read_text(encoding="utf-8")
+    undocumented, unlisted = [], []
+    for name in package.__all__:
+        places = _documented_as(getattr(package, name), name, inventory)
+        if not places:
+            undocumented.append(name)
+        elif not any(f'#{anchor}"' in page or f'id="{anchor}"' in page for full in places
+                     for anchor in (full, f"module-{full}")):
+            unlisted.append(name)
+    assert not undocumented, f"{package.__name__}.__all__ names with no entry in the API reference: {undocumented}"
+    assert not unlisted, f"{package.__name__}.__all__ names not linked from {PACKAGE_PAGES[package.__name__]}: {unlisted}"
+
+
+@pytest.mark.parametrize("package", PACKAGES, ids=lambda p: p.__name__)
+def test_api_reference_covers_every_public_module(site, package):
+    done, out = site
+    assert done.returncode == 0, "the build failed (see test_site_builds_without_warnings)"
+    inventory = _inventory(out)
+    modules = [package.__name__] + [
+        info.name for info in pkgutil.walk_packages(package.__path__, package.__name__ + ".")
+        if not any(part.startswith("_") for part in info.name.split("."))
+    ]
+    missing = [name for name in modules if inventory.get(name) != "module"]
+    assert not missing, f"public modules without a page section in docs/api/: {missing}"
