@@ -1,5 +1,7 @@
 """embrl_jax: EMBRL, expectation-maximization model-based RL under partial observability."""
 
+from importlib import metadata as _metadata
+
 from embrl_jax import buffer, checks, em, learners, linalg, mdp, models, ppo, rollout, stats, task, train
 from embrl_jax.elbo import (
     gaussian_entropy,
@@ -37,7 +39,10 @@ from embrl_jax.filters.online import OnlineFilter
 from embrl_jax.learners import LEARNERS, METHODS, ModelLearner
 from embrl_jax.train import Metrics, TrainConfig, Trainer, TrainState, make_train, make_trainer
 
-__version__ = "0.1.0"
+try:
+    __version__ = _metadata.version("embrl_jax")
+except _metadata.PackageNotFoundError:  # a source tree on sys.path, not installed
+    __version__ = "0+unknown"
 
 __all__ = [
     "Batch",
