@@ -100,8 +100,10 @@ def _protocol_members(protocol: type) -> tuple[str, ...]:
     return tuple(sorted(names))
 
 
+# Members the library reads with a default (``obs_shape(env)``: ``(obs_dim,)``).
+_DEFAULTED = ("obs_shape",)
 # What check_task requires: the protocol itself, so the two cannot disagree.
-_REQUIRED = _protocol_members(POMDP)
+_REQUIRED = tuple(name for name in _protocol_members(POMDP) if name not in _DEFAULTED)
 
 
 class TaskTrajectory(NamedTuple):
@@ -122,7 +124,7 @@ def check_task(env: POMDP) -> None:
     """Raises ``ValueError`` naming the problem when ``env`` does not implement ``POMDP``.
 
     Checks that every attribute and method ``POMDP`` declares exists (all
-    missing ones are named), that the action bounds have shape ``(A,)`` with
+    missing ones are named; ``obs_shape`` may be left out for ``(obs_dim,)``), that the action bounds have shape ``(A,)`` with
     ``low <= high``, that ``init_mean`` is ``(D,)`` and ``init_cov`` ``(D,
     D)`` (and, for a Gaussian observation model, ``observation_cov`` ``(O,
     O)``), and, by ``jax.eval_shape`` (nothing is computed), that ``init``,

@@ -119,7 +119,13 @@ def test_fenced_blocks_follow_the_convention():
 EXAMPLES_LIMIT = 600
 
 
-@pytest.mark.parametrize("page", sorted(EXAMPLES))
+# Pages whose examples train (a minute or more on 2 CPU cores): the full suite runs them, the fast tier not.
+TRAINING_PAGES = ("README.md", "docs/guides/training.md")
+
+
+@pytest.mark.parametrize(
+    "page", [pytest.param(p, marks=pytest.mark.slow) if p in TRAINING_PAGES else p for p in sorted(EXAMPLES)]
+)
 def test_examples_run(page):
     blocks = [(b.path, b.line, b.code) for b in EXAMPLES[page]]
     env = {**os.environ, "MPLBACKEND": "Agg"}
