@@ -39,7 +39,7 @@ METHODS = (
 ESTIMATORS = ("pf", "ekf")
 PARTICLE_SMOOTHERS = ("backward", "ancestors")
 INFLATIONS = ("offset", "scale")
-ENTROPY_ESTIMATORS = ("markov", "marginal")
+ENTROPY_ESTIMATORS = ("markov", "markov-plugin", "marginal")  # embrl_jax.elbo.particle_entropy
 RESAMPLING = ("systematic", "stratified", "multinomial")
 EXECUTION_FILTERS = ("default", "pf", "ekf")
 POLICY_UPDATES = ("outer_step", "model_step")
@@ -114,7 +114,8 @@ class EMConfig:
       gate_steps: gate only during the first K model-learning steps; None gates always.
       gate_smoothing: evidence-gated smoothing (§V-C); off always uses the smoother.
       gate_smoothing_steps: select only during the first K model-learning steps; 10, as §V-C suggests.
-      entropy_estimator: the particle E-step's H(q): "markov" (Gaussian Markov-chain fit) or "marginal" (paper's).
+      entropy_estimator: the particle E-step's H(q): "markov" (Gaussian Markov-chain fit, Wishart bias-corrected),
+        "markov-plugin" (the same without the correction, the default before it) or "marginal" (paper's).
       prior_steps: the first E-step per batch uses the prior model during the first K model-learning steps (§V-F).
       reward_steps: Adam steps on the reward model per model-learning step, where the reward is learned.
       reward_learning_rate: their step size; 3e-3 fits the reward MLP within those 50 steps.

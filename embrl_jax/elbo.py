@@ -27,6 +27,21 @@ Particle posteriors (§VI-B): ``particle_expected_log_joint`` (Monte Carlo
 sampled trajectories, or the paper's plug-in sum of marginal entropies) and
 ``weighted_particle_entropy`` (plug-in, weighted filter particles); see the
 section comment above them.
+
+What an ELBO can be compared with. The Gaussian ELBO is exact arithmetic on
+its posterior: ELBOs of any two Gaussian posteriors of the same data compare,
+and at the exact smoother posterior of a linear-Gaussian model the ELBO is
+the log-likelihood. A particle ELBO is a Monte Carlo estimate: ``Q`` is
+unbiased for its trajectories, and the default ``"markov"`` entropy is
+corrected for the finite-``M`` bias of its sample covariances, so particle
+ELBOs of the same data compare across ``M`` and with the Gaussian ELBO up to
+their Monte Carlo error and the smoother's own error (particle-smoother
+draws repeat particles, which lowers the entropy estimate). The
+``"markov-plugin"`` and ``"marginal"`` entropies are biased by amounts that
+depend on ``M``, ``T`` and ``D`` (``particle_entropy``): compare ELBOs made
+with them only at equal ``M``, ``T`` and ``D`` and the same estimator.
+``Metrics.elbo`` is the batch mean over trajectories, so it also depends on
+the batch's trajectories.
 """
 
 from __future__ import annotations
@@ -38,6 +53,7 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from embrl_jax import linalg
+from embrl_jax.config import ENTROPY_ESTIMATORS
 from embrl_jax.filters.kalman import linearize
 from embrl_jax.filters.particle import particle_moments
 from embrl_jax.ssm import (
@@ -303,7 +319,7 @@ def _plug_in_entropy(covs) -> jax.Array:
     return 0.5 * jnp.sum(dim * (1.0 + _LOG_2PI) + linalg.log_det(_jittered(covs)))
 
 
-_ENTROPY_ESTIMATORS = ("markov", "marginal")
+_ENTROPY_ESTIMATORS = ENTROPY_ESTIMATORS
 
 
 def _sample_moments(trajectories: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -314,7 +330,23 @@ def _sample_moments(trajectories: jax.Array) -> tuple[jax.Array, jax.Array]:
     return linalg.symmetrize(covs), cross
 
 
-def _markov_entropy(covs, cross) -> jax.Array:
+def wishart_log_det_bias(dim: int, num_samples: int) -> float:
+    """``E[log|S|] - log|Sigma|`` for the ``1/M`` sample covariance ``S`` of ``M`` Gaussian draws in ``dim`` dimensions.
+
+    ``M S`` is Wishart with ``M - 1`` degrees of freedom, so the bias is
+    ``sum_{i=0}^{dim-1} psi((M - 1 - i) / 2) + dim log(2 / M)`` (``psi`` the
+    digamma function); negative, and of order ``-dim (dim + 2) / (2 M)`` for
+    large ``M``. Needs ``M > dim`` (else the sample covariance is singular):
+    returns ``nan`` there.
+    """
+    from scipy.special import digamma
+
+    if num_samples <= dim:
+        return math.nan
+    return float(sum(digamma((num_samples - 1 - i) / 2.0) for i in range(dim)) + dim * math.log(2.0 / num_samples))
+
+
+def _markov_entropy(covs, cross, num_samples: int | None = None) -> jax.Array:
     """``H(s_0) + sum_t H(s_{t+1} | s_t)`` of the Gaussian Markov chain with these moments.
 
     The conditional covariance is the Schur complement ``Sigma_{t+1} -
@@ -329,7 +361,12 @@ def _markov_entropy(covs, cross) -> jax.Array:
     cond = linalg.symmetrize(covs[1:] - linalg.mm(jnp.swapaxes(whitened, -1, -2), whitened))
     const = 0.5 * dim * (1.0 + _LOG_2PI)
     log_dets = linalg.log_det(_jittered(covs[:1]))[0] + jnp.sum(linalg.log_det(_jittered(cond)))
-    return const * covs.shape[0] + 0.5 * log_dets
+    entropy = const * covs.shape[0] + 0.5 * log_dets
+    if num_samples is None or num_samples <= 2 * dim:
+        return entropy
+    # log|cond_t| = log|joint (s_{t+1}, s_t) sample covariance| - log|Sigma_t|, each Wishart.
+    single, joint = wishart_log_det_bias(dim, num_samples), wishart_log_det_bias(2 * dim, num_samples)
+    return entropy - 0.5 * (single + cross.shape[0] * (joint - single))
 
 
 def particle_entropy(trajectories: ArrayLike, estimator: str = "markov") -> jax.Array:
@@ -341,9 +378,26 @@ def particle_entropy(trajectories: ArrayLike, estimator: str = "markov") -> jax.
     mu_t)^T``, ``C_t = 1/M sum_m (s^m_{t+1} - mu_{t+1})(s^m_t - mu_t)^T`` and
     ``mu_t = 1/M sum_m s^m_t``: the formula of ``gaussian_entropy`` on sample
     moments, so it accounts for the dependence between time steps that the
-    Monte Carlo ``Q`` on the same trajectories sees. For samples of a Gaussian
-    Markov chain it is consistent for the joint entropy (its finite-``M`` bias
-    is that of the log-determinants of Wishart matrices: slightly negative).
+    Monte Carlo ``Q`` on the same trajectories sees, minus the bias of its
+    log-determinants. Each ``log|Sigma_{t+1} - C_t Sigma_t^{-1} C_t^T|`` is
+    the log-determinant of the ``2D``-dimensional sample covariance of ``(s_{t+1},
+    s_t)`` less that of ``Sigma_t``, and the sample covariances of ``M``
+    Gaussian draws are Wishart, whose expected log-determinant is known
+    (``wishart_log_det_bias``), so the estimate subtracts ``1/2 (b_D + T
+    (b_{2D} - b_D))``; with ``M <= 2D`` (the joint sample covariance singular)
+    no correction is made. The correction depends only on ``M``, ``T`` and
+    ``D``, so it moves two candidates' ELBOs alike (the E-step's gates are
+    unchanged) and makes ELBOs comparable across ``M``. With ``M`` exact
+    posterior draws of a 2-D linear-Gaussian model (T = 60, float64, mean of
+    20 sets of draws, ``tests/test_elbo_entropy.py``), the uncorrected
+    estimate was 49.9, 8.7 and 2.4 nats below the exact entropy at ``M`` =
+    8, 32 and 128, the corrected one within 0.5 nats at each (its standard
+    deviation 3.6, 0.87 and 0.44 nats per set). Draws that are not independent
+    (a particle smoother's, which repeat particles) have a spread below the
+    posterior's and the estimate stays low for them.
+
+    ``"markov-plugin"``: the same without the correction (the default before
+    it; biased low by the amounts above).
 
     ``"marginal"``: the paper's plug-in ``H = 1/2 sum_t log((2 pi e)^D
     |Sigma_t|)``, a sum of marginal entropies, which ignores the temporal
@@ -351,7 +405,7 @@ def particle_entropy(trajectories: ArrayLike, estimator: str = "markov") -> jax.
 
     Args:
       trajectories: ``(M, T+1, D)``.
-      estimator: ``"markov"`` or ``"marginal"`` (static).
+      estimator: ``"markov"``, ``"markov-plugin"`` or ``"marginal"`` (static).
 
     Returns:
       ``()``; very negative but finite for a collapsed sample (module comment).
@@ -362,7 +416,7 @@ def particle_entropy(trajectories: ArrayLike, estimator: str = "markov") -> jax.
     covs, cross = _sample_moments(trajectories)
     if estimator == "marginal":
         return _plug_in_entropy(covs)
-    return _markov_entropy(covs, cross)
+    return _markov_entropy(covs, cross, trajectories.shape[0] if estimator == "markov" else None)
 
 
 def weighted_particle_entropy(particles: ArrayLike, log_weights: ArrayLike) -> jax.Array:

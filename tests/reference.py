@@ -201,6 +201,16 @@ def exact_log_likelihood(model: LinearModel, observations: np.ndarray, actions: 
     return float(_log_normal(values, mean, cov))
 
 
+def exact_posterior(model: LinearModel, observations: np.ndarray, actions: np.ndarray):
+    """Mean ``(T+1, D)`` and dense covariance ``((T+1) D, (T+1) D)`` of ``p(s_{0:T} | o_{0:T}, a)``."""
+    S, offsets, cov_z, H, means, values, obs_cov = _stacked(model, observations, actions)
+    cross = S @ cov_z @ H.T
+    gain = cross @ np.linalg.inv(obs_cov)
+    mean = offsets + gain @ (values - means)
+    cov = S @ cov_z @ S.T - gain @ cross.T
+    return mean.reshape(-1, model.A.shape[0]), 0.5 * (cov + cov.T)
+
+
 def exact_posterior_entropy(model: LinearModel, observations: np.ndarray, actions: np.ndarray) -> float:
     """Entropy of ``p(s_{0:T} | o_{0:T}, a)`` from the dense joint posterior covariance."""
     S, _, cov_z, H, _, _, obs_cov = _stacked(model, observations, actions)

@@ -160,7 +160,7 @@ def _markov_entropies(key):
 
     def one(k):
         samples = sample_gaussian_posterior(k, posterior, 100)
-        return particle_entropy(samples), particle_entropy(samples, "marginal")
+        return particle_entropy(samples), particle_entropy(samples, "marginal"), particle_entropy(samples, "markov-plugin")
 
     return gaussian_entropy(posterior), jax.vmap(one)(jax.random.split(key, 64))
 
@@ -170,14 +170,19 @@ def test_markov_entropy_matches_gauss_markov_chain(x64):
     # From M i.i.d. paths the estimator's log-determinants are those of Wishart
     # matrices: M S_0 ~ W(P_0, M-1), and the residual scatter of regressing s_{t+1} on
     # s_t (with intercept) ~ W(Sigma_{t+1|t}, M-1-D), so its expectation is exact:
-    #   E H^ = H + 1/2 [shift(M-1) + T shift(M-1-D)].
-    # The terms of one run are dependent; the standard error comes from 64 runs.
+    #   E H^ = H + 1/2 [shift(M-1) + T shift(M-1-D)]
+    # for the plug-in; the default estimator subtracts that shift (computed in the
+    # library from the joint and marginal sample covariances, which gives the same
+    # shift), so its expectation is H. The terms of one run are dependent; the
+    # standard error comes from 64 runs.
     m, dim = 100, 2
-    exact, (markov, marginal) = jax.tree.map(np.asarray, _markov_entropies(jax.random.PRNGKey(8)))
+    exact, (markov, marginal, plugin) = jax.tree.map(np.asarray, _markov_entropies(jax.random.PRNGKey(8)))
     expected = exact + 0.5 * (_wishart_log_det_shift(m, dim, m - 1) + T * _wishart_log_det_shift(m, dim, m - 1 - dim))
-    mean, se = _mean_and_se(markov)
+    mean, se = _mean_and_se(plugin)
     assert abs(mean - expected) <= Z * se, (mean, expected, se)
-    assert abs(expected - exact) < 1.0, "the finite-M correction stays small"
+    mean, se = _mean_and_se(markov)
+    assert abs(mean - exact) <= Z * se, (mean, exact, se)
+    np.testing.assert_allclose(markov - plugin, exact - expected, rtol=1e-9)
     # The paper's plug-in sums marginal entropies: far above the joint entropy here.
     assert marginal.mean() - exact > 10.0 * se + 1.0
 
