@@ -6,9 +6,9 @@ errors; ``tests/test_docs.py`` runs the same build). The pages are Markdown
 (Google style, read by napoleon). The build needs no network.
 """
 
-import importlib
 import inspect
 import os
+import pkgutil
 import re
 import sys
 
@@ -51,16 +51,7 @@ _FIELD_DOC = re.compile(r"Alias for field number \d+$")
 
 def _resolve(dotted: str):
     """The object at ``dotted`` (a module path followed by attribute names)."""
-    parts = dotted.split(".")
-    for cut in range(len(parts), 0, -1):
-        try:
-            obj = importlib.import_module(".".join(parts[:cut]))
-        except ImportError:
-            continue
-        for attr in parts[cut:]:
-            obj = getattr(obj, attr)
-        return obj
-    raise ImportError(dotted)
+    return pkgutil.resolve_name(dotted)
 
 
 def _field_comment(cls, field: str) -> str:

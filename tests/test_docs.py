@@ -178,19 +178,10 @@ def _inventory(out: pathlib.Path) -> dict[str, str]:
 
 def _resolve(dotted: str):
     """The object at ``dotted`` (a module path, then attributes), or None."""
-    parts = dotted.split(".")
-    for cut in range(len(parts), 0, -1):
-        try:
-            obj = importlib.import_module(".".join(parts[:cut]))
-        except ImportError:
-            continue
-        try:
-            for attr in parts[cut:]:
-                obj = getattr(obj, attr)
-        except AttributeError:
-            return None
-        return obj
-    return None
+    try:
+        return pkgutil.resolve_name(dotted)
+    except (ImportError, AttributeError, ValueError):
+        return None
 
 
 def _documented_as(obj, name: str, inventory: dict[str, str]) -> list[str]:

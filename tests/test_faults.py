@@ -131,7 +131,7 @@ def test_gate_keeps_ek_embrl_learning_through_glitches():
     (clean_gated, _), (glitched_gated, infos) = _held_out_errors(gated, [clean, glitched])
     assert float(glitched_plain) > 10 * float(clean_plain)  # the failure the gate is for
     assert float(glitched_gated) < 1.5 * float(clean_plain)
-    assert abs(float(clean_gated) / float(clean_plain) - 1.0) < 0.1
+    assert float(clean_gated) < 1.1 * float(clean_plain)
     assert int(infos.num_gated[-1]) >= 2 and int(np.sum(infos.num_dropped)) == 0
 
 
@@ -151,7 +151,11 @@ def test_gate_keeps_p_embrl_learning_through_glitches():
     # P-EMBRL without the gate is hurt far less than EK-EMBRL on this batch (0.2127
     # against 0.2073 with EMConfig(estimator="pf") at XLA's default level; not
     # asserted): a reading far from every particle collapses the weights for one
-    # step, and the other smoothed trajectories carry the fit. The particle gate,
+    # step, and the other smoothed trajectories carry the fit. With TRAIN_EM's
+    # angle features (its default since these were measured; XLA's default level,
+    # jax 0.10.2) the ungated clean model is 0.2530 and the gated one
+    # 0.2213 (-12.5%): the gate helps this untrained model on clean data too, so
+    # the bound is one-sided, no worse by more than 10%. The particle gate,
     # which trusts the cloud's spread (``embrl_jax/filters/particle.py``), gates
     # most clean readings of the untrained model: 569 of the 808 in the first
     # step's last E-step, 160 in the fifth (the EKF's gate: 31, then 2). The
@@ -162,7 +166,7 @@ def test_gate_keeps_p_embrl_learning_through_glitches():
     gated = dataclasses.replace(plain, outlier_threshold=GATE)
     (clean_gated, clean_infos), (glitched_gated, infos) = _held_out_errors(gated, [clean, glitched], optimized_jit)
     assert float(glitched_gated) < 1.5 * float(clean_plain)
-    assert abs(float(clean_gated) / float(clean_plain) - 1.0) < 0.1
+    assert float(clean_gated) < 1.1 * float(clean_plain)
     assert int(infos.num_gated[-1]) >= 2
     assert int(np.sum(infos.num_dropped)) == 0 and int(np.sum(clean_infos.num_dropped)) == 0
 
@@ -272,6 +276,9 @@ def test_a_run_with_glitched_episodes_finishes_finite(outlier_threshold):
     glitches = int(np.sum(np.all(np.asarray(state.buffer.data.observations) == 100.0, axis=-1)))
     assert glitches >= 1, "the key must glitch at least one collected reading"
     for name in Metrics._fields:
+        if name == "heldout_reward_error":  # undefined (NaN) where the reward is known, as on pendulum
+            assert np.all(np.isnan(np.asarray(metrics.heldout_reward_error)))
+            continue
         assert np.all(np.isfinite(np.asarray(getattr(metrics, name)))), name
     assert metrics.num_gated.shape == (3,) and metrics.num_dropped.shape == (3,)
     if outlier_threshold is not None:
