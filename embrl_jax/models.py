@@ -65,6 +65,16 @@ def embed_angles(x: jax.Array, angle_dims: tuple[int, ...]) -> jax.Array:
     return jnp.concatenate([x[..., rest], jnp.sin(theta), jnp.cos(theta)], axis=-1)
 
 
+def float_dtype():
+    """The default float type: float32, or float64 under ``jax_enable_x64``.
+
+    Every network of the library creates its parameters in it (flax's
+    ``param_dtype`` is float32 whatever the setting), so a float64 study is
+    float64 throughout, parameters and optimizer states included.
+    """
+    return jnp.result_type(float)
+
+
 class ResidualMLP(nn.Module):
     """``net(s, a)``: the predicted change of state; ``(D,), (A,) -> (D,)``.
 
@@ -80,8 +90,8 @@ class ResidualMLP(nn.Module):
     def __call__(self, state: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([embed_angles(state, self.angle_dims), action], axis=-1)
         for width in self.hidden:
-            x = jnp.tanh(nn.Dense(width)(x))
-        return nn.Dense(self.state_dim, kernel_init=nn.initializers.zeros)(x)
+            x = jnp.tanh(nn.Dense(width, param_dtype=float_dtype())(x))
+        return nn.Dense(self.state_dim, kernel_init=nn.initializers.zeros, param_dtype=float_dtype())(x)
 
 
 class RewardMLP(nn.Module):
@@ -93,8 +103,8 @@ class RewardMLP(nn.Module):
     def __call__(self, state: jax.Array, action: jax.Array, next_state: jax.Array) -> jax.Array:
         x = jnp.concatenate([state, action, next_state], axis=-1)
         for width in self.hidden:
-            x = jnp.tanh(nn.Dense(width)(x))
-        return nn.Dense(1)(x)[..., 0]
+            x = jnp.tanh(nn.Dense(width, param_dtype=float_dtype())(x))
+        return nn.Dense(1, param_dtype=float_dtype())(x)[..., 0]
 
 
 class DynamicsParams(struct.PyTreeNode):
@@ -241,7 +251,7 @@ class RecurrentObservationModel(nn.Module):
     angle_dims: tuple[int, ...] = ()  # coordinates of o fed to the LSTM and the head as (sin, cos)
 
     def setup(self):
-        self.cell = nn.OptimizedLSTMCell(self.cell_size)
+        self.cell = nn.OptimizedLSTMCell(self.cell_size, param_dtype=float_dtype())
         # The head's input is [h_t, o_t]: o's angles sit after the cell_size entries of h.
         self.head = ResidualMLP(self.obs_dim, tuple(self.hidden), tuple(self.cell_size + i for i in self.angle_dims))
 
@@ -428,7 +438,9 @@ def orthogonal_init(scale: float = 1.0):
 
 
 def _dense(features: int, scale: float, name: str) -> nn.Dense:
-    return nn.Dense(features, kernel_init=orthogonal_init(scale), bias_init=nn.initializers.zeros, name=name)
+    return nn.Dense(
+        features, kernel_init=orthogonal_init(scale), bias_init=nn.initializers.zeros, name=name, param_dtype=float_dtype()
+    )
 
 
 _ANGLE_MARKER = "angle_"
