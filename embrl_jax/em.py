@@ -1025,9 +1025,10 @@ def regression_step(
             key, state.reward, state.reward_opt_state, inputs, actions, rewards, config, keep
         )
     zero = jnp.zeros((), dtype)
+    undefined = jnp.full((), jnp.nan, dtype)  # regression has no posterior, so no ELBO
     info = EMInfo(
-        elbo_before=zero,
-        elbo_after=zero,
+        elbo_before=undefined,
+        elbo_after=undefined,
         accept_rate=jnp.mean(accepted.astype(dtype)),
         smoothed_fraction=zero,
         em_iterations_run=jnp.asarray(config.em_iterations, jnp.int32),

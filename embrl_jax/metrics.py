@@ -19,9 +19,11 @@ class Metrics(NamedTuple):
     eval_return: jax.Array  # mean deterministic return on the true system
     model_error: jax.Array  # one-step squared error of the learned mean map on the new trajectories' true states
     estimation_error: jax.Array  # squared error of the executing filter's belief mean vs the true state
-    elbo: jax.Array  # batch-mean ELBO after the last model-learning step (0 for methods without one)
+    elbo: jax.Array  # batch-mean ELBO after the last model-learning step (NaN for methods without one)
     accept_rate: jax.Array  # mean accepted-update fraction over the outer step's model steps
-    ppo_return: jax.Array  # mean episode return inside the learned model in the last PPO update
+    # mean return of the episodes inside the learned model that ended in the last 5 PPO updates' rollouts;
+    # NaN when none ended there (rollouts shorter than the task's horizon, e.g. few PPO updates in all)
+    ppo_return: jax.Array
     # Faults, summed over the outer step's model-learning steps (0 for loops that do not report them):
     num_dropped: jax.Array = np.int32(0)  # () int32 batch trajectories left out as non-finite (LearnInfo.num_dropped)
     num_gated: jax.Array = np.int32(0)  # () int32 observations the E-step's outlier gate treated as missing

@@ -174,7 +174,7 @@ class OfflineMetrics(NamedTuple):
     returns: jax.Array  # (E,) total reward of deterministic episodes on the true system, through the filter
     estimation_error: jax.Array  # () squared error of the filter's belief mean vs the true state (NaN: n/a)
     model_error: jax.Array  # () one-step error of the learned mean map on the dataset's true states (NaN: n/a)
-    elbo: jax.Array  # (S,) batch-mean ELBO after each model-learning step (0 for methods without one)
+    elbo: jax.Array  # (S,) batch-mean ELBO after each model-learning step (NaN for methods without one)
     accept_rate: jax.Array  # (S,) accepted-update fraction of each model-learning step
     smoothed_fraction: jax.Array  # (S,) fraction of batch trajectories whose M-step used the smoothed posterior
     ppo_return: jax.Array  # () mean episode return inside the learned model in the last PPO updates

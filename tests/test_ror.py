@@ -116,7 +116,7 @@ def test_learns_a_linear_system_far_better_than_a_constant(linear):
         jax.random.key(0), s, observations, actions, jnp.zeros(actions.shape[:2]), config, fill, False
     ))
     state, info = step(state)
-    assert float(info.elbo) == 0.0 and float(info.accept_rate) == 1.0
+    assert np.isnan(float(info.elbo)) and float(info.accept_rate) == 1.0
     held_obs, held_actions = _linear_episodes(jax.random.key(5), 8, 20)
     means = _passes(state.model, held_obs, held_actions, fill).means
     mse = float(jnp.mean((means - held_obs[:, 1:]) ** 2))

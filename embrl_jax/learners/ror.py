@@ -182,7 +182,7 @@ def recurrent_regression_step(
         )
     dtype = jnp.result_type(params.chol_raw)
     info = base.LearnInfo(
-        elbo=jnp.zeros((), dtype),
+        elbo=jnp.full((), jnp.nan, dtype),  # no posterior, no ELBO
         accept_rate=jnp.mean(accepted.astype(dtype)),
         num_dropped=jnp.sum(~keep, dtype=jnp.int32),
         num_gated=jnp.zeros((), jnp.int32),
