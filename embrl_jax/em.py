@@ -101,7 +101,7 @@ class Batch(NamedTuple):
 
     observations: jax.Array  # (B, T+1, O) (or (B, T+1, ...) with a custom observation density)
     actions: jax.Array  # (B, T, A)
-    rewards: jax.Array  # (B, T)
+    rewards: jax.Array | None = None  # (B, T); needed only where the reward is learned (env.reward_known False)
 
 
 def _dynamics_optimizer(config: EMConfig) -> optax.GradientTransformation:
@@ -144,14 +144,53 @@ def em_init(
     dim = env.state_dim if state_dim is None else state_dim
     angles = model_angle_dims(env, config, angle_dims)
     dynamics = models.init_dynamics(key_dyn, dim, env.action_dim, config.hidden, config.init_noise, angles)
+    return _em_state(key_rew, dynamics, dim, env, config)
+
+
+def _em_state(key, dynamics: models.DynamicsParams, dim: int, env, config: EMConfig) -> EMState:
+    """The state of fresh dynamics: known noise if asked, a reward model from ``key``, fresh optimizers."""
     if config.known_noise:
         dynamics = dynamics.replace(chol_raw=_known_chol_raw(env, dim, dynamics.chol_raw.dtype))
-    reward = models.init_reward(key_rew, dim, env.action_dim, config.hidden)
+    reward = models.init_reward(key, dim, env.action_dim, config.hidden)
     opt = _dynamics_optimizer(config)
     rew_opt = optax.adam(config.reward_learning_rate)
     return EMState(
         dynamics, opt.init(dynamics), reward, rew_opt.init(reward), jnp.zeros((), jnp.int32), jnp.ones((), dynamics.chol_raw.dtype)
     )
+
+
+def em_init_parametric(
+    key: jax.Array, params, mean_fn, env, config: EMConfig, state_dim: int | None = None
+) -> EMState:
+    """Initial model-learning state of a parametric transition ``f(s, a) = mean_fn(params, s, a)``.
+
+    The same EM as the network's (``model_learning_step``: the E-step of
+    ``config.estimator``, gated M-steps on ``params`` and on ``Q_phi``, the
+    noise floor and inflation), on any pytree of float parameters and a pure
+    ``mean_fn(params, state (D,), action (A,)) -> (D,)``: a physical model's
+    constants, for instance. ``config.learning_rate`` is the parameters' Adam
+    step size and ``config.weight_decay`` pulls them to zero (keep it 0 for
+    physical constants); ``config.hidden`` and ``angle_features`` do not apply.
+    With ``config.known_noise`` the noise is the task's ``transition_cov``.
+
+    Args:
+      key: PRNG key (for the reward model, learned where ``env.reward_known``
+        is False).
+      params: initial parameters.
+      mean_fn: the mean map.
+      env: the task's known parts (``action_dim``, ``state_dim`` unless given).
+      config: settings.
+      state_dim: the model's state size; default ``env.state_dim``.
+
+    Returns:
+      ``EMState``, for ``model_learning_step``.
+    """
+    dim = env.state_dim if state_dim is None else state_dim
+    dynamics = models.parametric_dynamics(params, mean_fn, dim, config.init_noise)
+    out = jax.eval_shape(models.transition_fn(dynamics), jnp.zeros(dim), jnp.zeros(env.action_dim))
+    if tuple(out.shape) != (dim,):
+        raise ValueError(f"mean_fn(params, state, action) must return shape ({dim},), got {tuple(out.shape)}")
+    return _em_state(key, dynamics, dim, env, config)
 
 
 def model_angle_dims(env, config: EMConfig, angle_dims: tuple[int, ...] | None = None) -> tuple[int, ...]:
@@ -743,7 +782,7 @@ def _em_iteration(ctx: _Context, carry: _EMCarry, inputs) -> tuple[_EMCarry, Non
     return jax.lax.cond(carry.active, run, lambda c: c, carry), None
 
 
-def _check_batch(batch: Batch, config: EMConfig, prior_ssm: GaussianSSM | None) -> None:
+def _check_batch(batch: Batch, config: EMConfig, prior_ssm: GaussianSSM | None, env) -> None:
     observations, actions = batch.observations, batch.actions
     if actions.ndim != 3:
         raise ValueError(f"batch.actions must have shape (B, T, A), got {actions.shape}")
@@ -754,6 +793,8 @@ def _check_batch(batch: Batch, config: EMConfig, prior_ssm: GaussianSSM | None) 
         )
     if config.prior_steps > 0 and prior_ssm is None:
         raise ValueError("EMConfig.prior_steps > 0 needs a prior_ssm")
+    if batch.rewards is None and not env.reward_known:
+        raise ValueError("batch.rewards is None, but the task's reward is learned (env.reward_known is False)")
 
 
 def _initial_carry(state: EMState, batch: Batch) -> _EMCarry:
@@ -805,7 +846,7 @@ def model_learning_step(
     Returns:
       ``(EMState, EMInfo)``.
     """
-    _check_batch(batch, config, prior_ssm)
+    _check_batch(batch, config, prior_ssm, env)
     ctx = _Context(
         batch=batch,
         env=env,

@@ -110,11 +110,14 @@ class RewardMLP(nn.Module):
 class DynamicsParams(struct.PyTreeNode):
     """Parameters of the learned transition (a pytree; ``angle_dims`` is static, not a leaf)."""
 
-    net: Any  # flax variables of ResidualMLP
+    net: Any  # flax variables of ResidualMLP, or the pytree of parameters of ``mean_fn``
     chol_raw: jax.Array  # (D, D): strict lower part is L's, diagonal is log diag(L)
     # The network's input coordinates embedded as (sin, cos) (``embed_angles``); part of the model's
     # structure, like the hidden widths, so every function of the parameters builds the same network.
     angle_dims: tuple[int, ...] = struct.field(pytree_node=False, default=())
+    # A parametric mean map ``mean_fn(net, s, a) -> s'`` in place of the network (``parametric_dynamics``);
+    # static, part of the model's structure. None: ``s + ResidualMLP(s, a)``.
+    mean_fn: Callable | None = struct.field(pytree_node=False, default=None)
 
     def _replace(self, **changes) -> DynamicsParams:
         """``replace``, under the name it had while these parameters were a ``NamedTuple``."""
@@ -150,6 +153,27 @@ def init_dynamics(
     return DynamicsParams(net, chol_raw, angle_dims)
 
 
+def parametric_dynamics(params: Any, mean_fn: Callable, state_dim: int, init_noise: float = 0.1) -> DynamicsParams:
+    """Dynamics parameters of a user's transition model: ``f(s, a) = mean_fn(params, s, a)``, ``Q_phi = init_noise I``.
+
+    ``params`` is any pytree of float arrays (a physical model's constants,
+    say); ``mean_fn(params, state (D,), action (A,)) -> (D,)`` must be pure
+    and differentiable in ``params``. EM then learns ``params`` and ``Q_phi``
+    as it learns the network's (``em.em_init_parametric``).
+    """
+    if init_noise <= 0:
+        raise ValueError(f"init_noise must be positive, got {init_noise}")
+    if not callable(mean_fn):
+        raise ValueError(f"mean_fn must be callable, got {type(mean_fn).__name__}")
+    leaves = jax.tree.leaves(params)
+    if not leaves or not all(jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) for x in leaves):
+        raise ValueError("params must be a non-empty pytree of float arrays")
+    params = jax.tree.map(jnp.asarray, params)
+    dtype = jnp.result_type(*leaves)
+    chol_raw = 0.5 * jnp.log(jnp.asarray(init_noise, dtype)) * jnp.eye(state_dim, dtype=dtype)
+    return DynamicsParams(params, chol_raw, (), mean_fn)
+
+
 def noise_chol(params: DynamicsParams) -> jax.Array:
     """``L`` with ``Q_phi = L L^T``; ``(D, D)`` lower triangular, positive diagonal."""
     raw = params.chol_raw
@@ -169,7 +193,9 @@ def _hidden_widths(variables) -> tuple[int, ...]:
 
 
 def transition_fn(params: DynamicsParams) -> Callable:
-    """The mean map ``f_phi(s, a) = s + net_phi(s, a)``; ``(D,), (A,) -> (D,)``."""
+    """The mean map ``f_phi(s, a) = s + net_phi(s, a)`` (or ``mean_fn(net, s, a)``); ``(D,), (A,) -> (D,)``."""
+    if params.mean_fn is not None:
+        return lambda state, action: params.mean_fn(params.net, state, action)
     state_dim = params.chol_raw.shape[-1]
     module = ResidualMLP(state_dim, _hidden_widths(params.net), params.angle_dims)
 

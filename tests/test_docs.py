@@ -120,7 +120,7 @@ EXAMPLES_LIMIT = 600
 
 
 # Pages whose examples train (a minute or more on 2 CPU cores): the full suite runs them, the fast tier not.
-TRAINING_PAGES = ("README.md", "docs/guides/training.md")
+TRAINING_PAGES = ("README.md", "docs/guides/training.md", "docs/guides/parametric.md")
 
 
 @pytest.mark.parametrize(
