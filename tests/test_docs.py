@@ -119,16 +119,14 @@ def test_fenced_blocks_follow_the_convention():
 EXAMPLES_LIMIT = 600
 
 
-# Pages whose examples train (a minute or more on 2 CPU cores): the full suite runs them, the fast tier not.
-TRAINING_PAGES = ("README.md", "docs/guides/training.md", "docs/guides/parametric.md")
-
-
-@pytest.mark.parametrize(
-    "page", [pytest.param(p, marks=pytest.mark.slow) if p in TRAINING_PAGES else p for p in sorted(EXAMPLES)]
-)
+# The examples and the site build take minutes on 2 CPU cores (compiling, training, Sphinx): the full
+# suite runs them, the fast tier (-m "not slow") does not.
+@pytest.mark.slow
+@pytest.mark.parametrize("page", sorted(EXAMPLES))
 def test_examples_run(page):
     blocks = [(b.path, b.line, b.code) for b in EXAMPLES[page]]
-    env = {**os.environ, "MPLBACKEND": "Agg"}
+    # The session's compilation cache (tests/conftest.py): a program an earlier test or page compiled loads.
+    env = {**os.environ, "MPLBACKEND": "Agg", "JAX_COMPILATION_CACHE_DIR": os.environ["EMBRL_JAX_COMPILATION_CACHE"]}
     try:
         done = subprocess.run(
             [sys.executable, "-c", _RUNNER], input=json.dumps(blocks), cwd=ROOT, env=env,
@@ -192,12 +190,14 @@ def _documented_as(obj, name: str, inventory: dict[str, str]) -> list[str]:
             and _resolve(full) is obj]
 
 
+@pytest.mark.slow
 def test_site_builds_without_warnings(site):
     done, out = site
     assert done.returncode == 0, f"sphinx-build -W failed:\n{done.stderr[-4000:]}"
     assert (out / "index.html").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("package", PACKAGES, ids=lambda p: p.__name__)
 def test_api_reference_documents_every_exported_name(site, package):
     done, out = site
@@ -216,6 +216,7 @@ def test_api_reference_documents_every_exported_name(site, package):
     assert not unlisted, f"{package.__name__}.__all__ names not linked from {PACKAGE_PAGES[package.__name__]}: {unlisted}"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("package", PACKAGES, ids=lambda p: p.__name__)
 def test_api_reference_covers_every_public_module(site, package):
     done, out = site

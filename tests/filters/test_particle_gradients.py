@@ -23,6 +23,8 @@ import pytest
 from embrl_jax import GaussianSSM, bootstrap_particle_filter, pf_init, pf_step
 from tests.reference import exact_log_likelihood, random_linear_model, simulate
 
+pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m "not slow") does not
+
 T, N, K = 15, 1024, 128
 Z = 3.0
 
