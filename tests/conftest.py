@@ -54,6 +54,7 @@ def x64():
 # (3.5 and later) queues the files by their number of tests instead, which
 # started the one-test ``test_learning.py`` (81 s) among the last.
 _LONG_FIRST = (
+    "tests/test_docs_examples.py",  # not from the profile: the pages' examples, minutes in one file
     "tests/test_faults.py",
     "tests/test_learners.py",
     # Not in that profile: about 100 s in one process on a busy 2-core machine (the site's build and

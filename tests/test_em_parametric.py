@@ -1,9 +1,10 @@
 """EM on a user's parametric transition (``em.em_init_parametric``): checks and wiring.
 
 That the same EM recovers a physical model's constants is shown by the
-guide ``docs/guides/parametric.md``, whose example asserts it and runs in
-the full suite (``tests/test_docs.py``): a pendulum's length and damping
-from 32 episodes of angle readings, EK-EMBRL and P-EMBRL within 5%.
+guide ``docs/guides/parametric.md``: a pendulum's length and damping from
+32 episodes of angle readings. Its EK-EMBRL example asserts both within 5%
+and runs in the full suite (``tests/test_docs_examples.py``); its P-EMBRL
+block (200 steps, about two minutes) is shown, not run.
 """
 
 import jax

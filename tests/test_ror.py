@@ -182,7 +182,7 @@ def test_vmapped_seeds_train_with_finite_returns(pendulum):
     assert np.all(np.isfinite(metrics.eval_return)) and np.all(np.isfinite(metrics.ppo_return))
     assert not np.allclose(metrics.eval_return[0], metrics.eval_return[1])
     assert np.all(np.isnan(metrics.model_error)) and np.all(np.isnan(metrics.estimation_error))
-    np.testing.assert_array_equal(metrics.elbo, 0.0)
+    assert np.all(np.isnan(metrics.elbo))  # no posterior, no ELBO
 
 
 @pytest.mark.slow

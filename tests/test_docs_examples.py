@@ -1,0 +1,37 @@
+"""The examples of README.md and of the documentation's pages run (see ``tests/test_docs.py`` for the convention).
+
+Apart from the site's build so that the two, each minutes long on 2 CPU
+cores, can run on different pytest-xdist workers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tests.test_docs import _RUNNER, EXAMPLES, ROOT
+
+# Seconds a page's examples may take; the guides' take under a minute on 2 CPU cores.
+EXAMPLES_LIMIT = 600
+
+
+# The examples and the site build take minutes on 2 CPU cores (compiling, training, Sphinx): the full
+# suite runs them, the fast tier (-m "not slow") does not.
+@pytest.mark.slow
+@pytest.mark.parametrize("page", sorted(EXAMPLES))
+def test_examples_run(page):
+    blocks = [(b.path, b.line, b.code) for b in EXAMPLES[page]]
+    # The session's compilation cache (tests/conftest.py): a program an earlier test or page compiled loads.
+    env = {**os.environ, "MPLBACKEND": "Agg", "JAX_COMPILATION_CACHE_DIR": os.environ["EMBRL_JAX_COMPILATION_CACHE"]}
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", _RUNNER], input=json.dumps(blocks), cwd=ROOT, env=env,
+            capture_output=True, text=True, timeout=EXAMPLES_LIMIT,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the examples of {page} ran over {EXAMPLES_LIMIT} s: keep them tiny")
+    assert done.returncode == 0, f"an example of {page} failed:\n{done.stderr[-4000:]}"
