@@ -296,7 +296,8 @@ def table3_failed_runs(record: str, results: str) -> list[dict]:
             "new_return": math.nan, "new_normalized": math.nan,
         }  # fmt: skip
         run, dataset = int(row["run"]), int(row["dataset"])
-        if new and method in new[0] and new_reference is not None and run < new[0][method].shape[0]:
+        ran = new and method in new[0] and run < new[0][method].shape[0] and dataset < new[0][method].shape[1]
+        if ran and new_reference is not None:  # a partial rerun leaves the rest NaN
             entry["new_return"] = float(new[0][method][run, dataset])
             entry["new_normalized"] = float(normalize(entry["new_return"], new[1], new_reference))
         out.append(entry)
