@@ -175,12 +175,18 @@ def test_site_builds_without_warnings(site):
     assert (out / "index.html").exists()
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("package", PACKAGES, ids=lambda p: p.__name__)
-def test_api_reference_documents_every_exported_name(site, package):
+@pytest.fixture(scope="module")
+def built(site):
+    """``(output folder, objects.inv entries)`` of a build that succeeded."""
     done, out = site
     assert done.returncode == 0, "the build failed (see test_site_builds_without_warnings)"
-    inventory = _inventory(out)
+    return out, _inventory(out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("package", PACKAGES, ids=lambda p: p.__name__)
+def test_api_reference_documents_every_exported_name(built, package):
+    out, inventory = built
     page = (out / PACKAGE_PAGES[package.__name__]).read_text(encoding="utf-8")
     undocumented, unlisted = [], []
     for name in package.__all__:
@@ -196,10 +202,8 @@ def test_api_reference_documents_every_exported_name(site, package):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("package", PACKAGES, ids=lambda p: p.__name__)
-def test_api_reference_covers_every_public_module(site, package):
-    done, out = site
-    assert done.returncode == 0, "the build failed (see test_site_builds_without_warnings)"
-    inventory = _inventory(out)
+def test_api_reference_covers_every_public_module(built, package):
+    _, inventory = built
     modules = [package.__name__] + [
         info.name for info in pkgutil.walk_packages(package.__path__, package.__name__ + ".")
         if not any(part.startswith("_") for part in info.name.split("."))
