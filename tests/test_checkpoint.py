@@ -11,7 +11,7 @@ import pytest
 import envs
 from embrl_jax import checkpoint
 from embrl_jax.train import make_trainer
-from tests.test_train import TINY
+from tests.configs import TINY
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,6 @@ compile without XLA's backend optimizations, as the test process does
 """
 
 import dataclasses
-import hashlib
 import json
 import os
 import shutil
@@ -27,27 +26,11 @@ from embrl_jax import checkpoint, cli, em, ppo
 from embrl_jax.cli import flags, plans, runs
 from embrl_jax.train import TrainConfig
 from tests.compiling import QUICK_XLA_FLAGS
-from tests.test_train import TINY
+from tests.configs import TINY, tiny_argv
+from tests.snapshots import snapshot
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 12  # enough outer steps (one ~0.1 s checkpoint each) to kill a run in the middle
-
-
-def changed_settings(config: TrainConfig = TINY) -> list[tuple]:
-    """``(flags setting, formatted value)`` where ``config`` differs from the default (method, outer steps left out)."""
-    changed = []
-    for s in flags.settings():
-        value = config
-        for part in s.path:
-            value = getattr(value, part)
-        if s.path not in (("method",), ("num_outer_steps",), ("em", "estimator")) and value != s.default:
-            changed.append((s, flags.format_value(value)))
-    return changed
-
-
-def tiny_argv(config: TrainConfig = TINY) -> list[str]:
-    """Flags that turn the default TrainConfig into ``config`` (method and outer steps left out)."""
-    return [part for s, value in changed_settings(config) for part in (s.flag, value)]
 
 
 RUN = ["--env", "pendulum", "--env-arg", "horizon=10", "--seeds", "8", "--seed", "3", *tiny_argv()]
@@ -218,7 +201,7 @@ def test_resume_refuses_conflicting_settings(tmp_path, capsys, no_compile):
     run = runs.Run("pendulum", {"horizon": 10}, runs.env_constants(env), 2, 3, 1, config)
     runs.write_run(str(tmp_path), run)
     runs.start_metrics(str(tmp_path / "metrics.csv"))
-    before = _snapshot(tmp_path)
+    before = snapshot(tmp_path)
     resume = ["train", "--resume", str(tmp_path)]
     _one_line_error(capsys, [*resume, "--seeds", "3"], "--seeds 3 conflicts with the run's config.json (2)")
     _one_line_error(capsys, [*resume, "--em-hidden", "16,16"], "--em-hidden 16,16 conflicts with the run's config.json")
@@ -228,23 +211,10 @@ def test_resume_refuses_conflicting_settings(tmp_path, capsys, no_compile):
     _one_line_error(capsys, [*resume, "--out", str(tmp_path / "x")], "name different folders")
     message = "compare --resume takes no run settings (--seeds)"
     _one_line_error(capsys, ["compare", "--resume", str(tmp_path), "--seeds", "2"], message)
-    assert _snapshot(tmp_path) == before
+    assert snapshot(tmp_path) == before
 
 
 # ------------------------------------------------------------- subprocesses
-
-
-def _snapshot(folder) -> dict:
-    """Every file under ``folder``: size, modification time and content hash."""
-    out = {}
-    for dirpath, _, names in os.walk(folder):
-        for name in names:
-            path = os.path.join(dirpath, name)
-            with open(path, "rb") as f:
-                digest = hashlib.sha256(f.read()).hexdigest()
-            stat = os.stat(path)
-            out[os.path.relpath(path, folder)] = (stat.st_size, stat.st_mtime_ns, digest)
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -336,7 +306,7 @@ def test_killed_run_resumes_to_the_same_metrics(finished, killed, damaged):
 CALLS_SCRIPT = """
 import json, os, sys, tempfile
 from embrl_jax import cli
-from tests.test_cli import _snapshot
+from tests.snapshots import snapshot
 
 results = {}
 for name, (argv, watch) in json.loads(sys.argv[1]).items():  # one process: the imports and compilations are shared
@@ -353,7 +323,7 @@ for name, (argv, watch) in json.loads(sys.argv[1]).items():  # one process: the 
             os.dup2(saved[1], 2)
         out.seek(0)
         err.seek(0)
-        results[name] = [code, out.read(), err.read(), _snapshot(watch) if watch else None]
+        results[name] = [code, out.read(), err.read(), snapshot(watch) if watch else None]
 print(json.dumps(results))
 """
 
@@ -385,7 +355,7 @@ def damaged(finished, killed, tmp_path_factory, sub_env):
     (cases["rows_behind"] / "metrics.csv").write_text("".join(lines[:-2]) + lines[-2][:9])
     # Rows past the newest checkpoint (here: that checkpoint deleted):
     shutil.rmtree(cases["rows_ahead"] / "checkpoints" / f"step_{STEPS}")
-    before = {name: _snapshot(path) for name, path in cases.items()}
+    before = {name: snapshot(path) for name, path in cases.items()}
     compared = base / "cmp"
     calls = {
         "killed": (["train", "--resume", str(killed[0])], None),
@@ -418,7 +388,7 @@ def test_bad_checkpoints_exit_2_and_change_nothing(damaged, case, message):
     assert code == 2 and out == ""
     assert err.startswith("embrl: error: ") and err.count("\n") == 1, err
     assert message.format(path=cases[case]) in err, err
-    assert _snapshot(cases[case]) == before[case]
+    assert snapshot(cases[case]) == before[case]
 
 
 @pytest.mark.slow

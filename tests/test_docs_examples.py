@@ -1,4 +1,4 @@
-"""The examples of README.md and of the documentation's pages run (see ``tests/test_docs.py`` for the convention).
+"""The examples of README.md and of the documentation's pages run (``tests/markdown_examples.py`` says which blocks and how).
 
 Apart from the site's build so that the two, each minutes long on 2 CPU
 cores, can run on different pytest-xdist workers.
@@ -13,7 +13,7 @@ import sys
 
 import pytest
 
-from tests.test_docs import _RUNNER, EXAMPLES, ROOT
+from tests.markdown_examples import EXAMPLES, ROOT, RUNNER
 
 # Seconds a page's examples may take; the guides' take under a minute on 2 CPU cores.
 EXAMPLES_LIMIT = 600
@@ -29,7 +29,7 @@ def test_examples_run(page):
     env = {**os.environ, "MPLBACKEND": "Agg", "JAX_COMPILATION_CACHE_DIR": os.environ["EMBRL_JAX_COMPILATION_CACHE"]}
     try:
         done = subprocess.run(
-            [sys.executable, "-c", _RUNNER], input=json.dumps(blocks), cwd=ROOT, env=env,
+            [sys.executable, "-c", RUNNER], input=json.dumps(blocks), cwd=ROOT, env=env,
             capture_output=True, text=True, timeout=EXAMPLES_LIMIT,
         )
     except subprocess.TimeoutExpired:

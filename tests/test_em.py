@@ -1,6 +1,5 @@
 """EM model learning: system identification, gating, gated smoothing, plain-EM equivalence, vmap."""
 
-import types
 
 import jax
 import jax.numpy as jnp
@@ -12,38 +11,7 @@ from embrl_jax import em, models
 from embrl_jax.filters.kalman import extended_kalman_filter, extended_kalman_smoother
 from tests import reference
 from tests.compiling import optimized_jit
-
-ROT = 0.3
-A_TRUE = 0.95 * np.array([[np.cos(ROT), -np.sin(ROT)], [np.sin(ROT), np.cos(ROT)]])
-B_TRUE = np.array([[0.0], [0.5]])
-LINEAR = reference.LinearModel(
-    A=A_TRUE, B=B_TRUE, c=np.zeros(2), C=np.eye(2), d=np.zeros(2),
-    Q=0.01 * np.eye(2), R=0.1 * np.eye(2), m0=np.zeros(2), P0=np.eye(2),
-)  # fmt: skip
-
-
-def _env(model):
-    return types.SimpleNamespace(
-        state_dim=2,
-        action_dim=1,
-        observation_fn=lambda s: jnp.asarray(model.C, jnp.float32) @ s,
-        observation_cov=jnp.asarray(model.R, jnp.float32),
-        init_mean=jnp.asarray(model.m0, jnp.float32),
-        init_cov=jnp.asarray(model.P0, jnp.float32),
-        reward_known=True,
-        observation_log_prob=None,
-    )
-
-
-def _data(seed, num, horizon):
-    rng = np.random.default_rng(seed)
-    actions = rng.normal(size=(num, horizon, 1))
-    sims = [reference.simulate(rng, LINEAR, actions[i]) for i in range(num)]
-    states = np.stack([s for s, _ in sims])
-    observations = np.stack([o for _, o in sims])
-    batch = em.Batch(jnp.asarray(observations, jnp.float32), jnp.asarray(actions, jnp.float32), jnp.zeros((num, horizon)))
-    return states, batch
-
+from tests.linear_task import A_TRUE, B_TRUE, LINEAR, linear_data, linear_env
 
 def test_config_validation_names_the_field():
     with pytest.raises(ValueError, match="EMConfig.estimator must be one of"):
@@ -81,11 +49,11 @@ def test_m_steps_reuse_the_e_steps_observation_terms(m_step_samples):
 
         return log_prob
 
-    env = _env(LINEAR)
+    env = linear_env(LINEAR)
     env.observation_log_prob = counted()
     config = em.EMConfig(num_particles=8, num_smoothed=4, m_steps=3, em_iterations=2, hidden=(4,),
                          m_step_samples=m_step_samples)
-    _, batch = _data(0, 2, 5)
+    _, batch = linear_data(0, 2, 5)
     state = em.em_init(jax.random.key(0), env, config)
     out = jax.eval_shape(lambda k, s: em.model_learning_step(k, s, batch, env, config), jax.random.key(1), state)
     per_step = len(calls)
@@ -101,8 +69,8 @@ def test_m_steps_reuse_the_e_steps_observation_terms(m_step_samples):
 
 @pytest.mark.slow
 def test_ek_embrl_identifies_a_linear_gaussian_system():
-    env = _env(LINEAR)
-    states, batch = _data(0, 64, 50)
+    env = linear_env(LINEAR)
+    states, batch = linear_data(0, 64, 50)
     config = em.EMConfig(estimator="ekf", learning_rate=1e-3, noise_offset=0.0, hidden=(16, 16))
     state = em.em_init(jax.random.key(0), env, config)
 
@@ -152,7 +120,7 @@ _GATE_CONFIG = dict(estimator="ekf", em_iterations=1, m_steps=10, learning_rate=
 
 
 def _gating_run(gate, seed, batch):
-    env = _env(LINEAR)
+    env = linear_env(LINEAR)
     config = em.EMConfig(gate_updates=gate, **_GATE_CONFIG)
     state = em.em_init(jax.random.key(seed), env, config)
     return em.model_learning_step(jax.random.key(seed + 100), state, batch, env, config)
@@ -169,7 +137,7 @@ def test_accepted_updates_never_lower_q():
     # elbo_before = Q(q, phi_final) - Q(q, phi_0), a chain of accepted updates. A step
     # size far too large for this problem makes ungated Adam lower Q.
     seeds = jnp.arange(6)
-    batches = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[_data(int(i), 8, 20)[1] for i in seeds])
+    batches = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[linear_data(int(i), 8, 20)[1] for i in seeds])
     _, gated = _gating_runs(True, seeds, batches)
     _, ungated = _gating_runs(False, seeds, batches)
     drop_gated = np.asarray(gated.elbo_after - gated.elbo_before)
@@ -189,8 +157,8 @@ _PLAIN = dict(
 @pytest.mark.slow
 @pytest.mark.parametrize("inflation, step", [("offset", 0), ("offset", 3), ("scale", 3)])
 def test_gating_off_is_plain_em(inflation, step):
-    env = _env(LINEAR)
-    _, batch = _data(3, 4, 15)
+    env = linear_env(LINEAR)
+    _, batch = linear_data(3, 4, 15)
     config = em.EMConfig(inflation=inflation, **_PLAIN)
     state = em.em_init(jax.random.key(0), env, config)._replace(step=jnp.asarray(step, jnp.int32))
     new_state, info = jax.jit(lambda s: em.model_learning_step(jax.random.key(1), s, batch, env, config))(state)
@@ -244,7 +212,7 @@ def test_gating_off_is_plain_em(inflation, step):
 
 def test_gated_smoothing_prefers_filter_when_smoother_is_worse():
     true_ssm = reference.to_ssm(LINEAR, jnp.float32)
-    _, batch = _data(4, 1, 20)
+    _, batch = linear_data(4, 1, 20)
     obs, act = batch.observations[0], batch.actions[0]
     config = em.EMConfig(estimator="ekf")
     # A confidently wrong filter model: constant drift, tiny noise. Its smoother drags
@@ -262,8 +230,8 @@ def test_gated_smoothing_prefers_filter_when_smoother_is_worse():
 
 @pytest.mark.slow
 def test_model_learning_step_vmaps_over_seeds():
-    env = _env(LINEAR)
-    _, batch = _data(5, 4, 10)
+    env = linear_env(LINEAR)
+    _, batch = linear_data(5, 4, 10)
     config = em.EMConfig(estimator="ekf", em_iterations=1, m_steps=2, hidden=(8, 8))
 
     def run(key):

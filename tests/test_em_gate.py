@@ -10,10 +10,10 @@ import numpy as np
 from embrl_jax import em, models
 from embrl_jax.filters.kalman import extended_kalman_smoother
 from tests import reference
-from tests.test_em import LINEAR, _data, _env
+from tests.linear_task import LINEAR, linear_data, linear_env
 
-ENV = _env(LINEAR)
-_, BATCH = _data(11, 8, 20)
+ENV = linear_env(LINEAR)
+_, BATCH = linear_data(11, 8, 20)
 HORIZON = BATCH.actions.shape[1]
 
 pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m 'not slow') does not
@@ -157,7 +157,7 @@ def _runs_at_step(step, keys, batches):
 
 def test_gate_steps_turns_gating_off_after_k_steps():
     keys = jax.random.split(jax.random.key(5), 6)
-    batches = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[_data(int(i), 8, 20)[1] for i in range(6)])
+    batches = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[linear_data(int(i), 8, 20)[1] for i in range(6)])
     early = _runs_at_step(jnp.int32(0), keys, batches)
     late = _runs_at_step(jnp.int32(1), keys, batches)
     assert np.any(np.asarray(early.accept_rate) < 1.0)

@@ -11,15 +11,15 @@ import pytest
 
 from embrl_jax import em, models
 from embrl_jax.filters.kalman import extended_kalman_smoother
-from tests.test_em import LINEAR, _data, _env
+from tests.linear_task import LINEAR, linear_data, linear_env
 
-_, BATCH = _data(12, 6, 15)
+_, BATCH = linear_data(12, 6, 15)
 
 pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m 'not slow') does not
 
 
 def _known_env():
-    env = _env(LINEAR)
+    env = linear_env(LINEAR)
     env.transition_cov = jnp.asarray([[0.01, 0.004], [0.004, 0.02]], jnp.float32)  # not the initial 0.01 I
     return env
 
@@ -56,14 +56,14 @@ def test_known_noise_stays_fixed_while_the_network_learns():
 def test_known_noise_is_fixed_in_regression_too_and_needs_the_task_noise():
     env = _known_env()
     state = em.em_init(jax.random.key(0), env, _KNOWN)
-    states, _ = _data(12, 6, 15)
+    states, _ = linear_data(12, 6, 15)
     inputs = jnp.asarray(states, jnp.float32)
     step = jax.jit(lambda s: em.regression_step(jax.random.key(1), s, inputs, BATCH.actions, BATCH.rewards, _KNOWN, False))
     new_state, _ = step(state)
     np.testing.assert_array_equal(new_state.dynamics.chol_raw, state.dynamics.chol_raw)
     assert not np.allclose(jax.tree.leaves(new_state.dynamics.net)[0], jax.tree.leaves(state.dynamics.net)[0])
     with pytest.raises(ValueError, match="EMConfig.known_noise needs a task with transition_cov"):
-        em.em_init(jax.random.key(0), _env(LINEAR), _KNOWN)
+        em.em_init(jax.random.key(0), linear_env(LINEAR), _KNOWN)
     with pytest.raises(ValueError, match="EMConfig.known_noise"):
         em.em_init(jax.random.key(0), env, _KNOWN, state_dim=3)
     with pytest.raises(ValueError, match="EMConfig.known_noise must be a bool"):
@@ -81,7 +81,7 @@ _SWITCH = em.EMConfig(
 
 
 def test_gate_smoothing_steps_switches_to_the_smoother():
-    env = _env(LINEAR)
+    env = linear_env(LINEAR)
     state = em.em_init(jax.random.key(2), env, _SWITCH)
 
     @jax.jit
@@ -107,7 +107,7 @@ def test_fit_reward_learns_a_reward_of_states():
 
 
 def test_learned_reward_is_fit_on_the_posterior_means():
-    env = types.SimpleNamespace(**{**vars(_env(LINEAR)), "reward_known": False})
+    env = types.SimpleNamespace(**{**vars(linear_env(LINEAR)), "reward_known": False})
     config = em.EMConfig(
         estimator="ekf", em_iterations=1, m_steps=2, gate_smoothing=False, reward_steps=5, hidden=(8, 8)
     )

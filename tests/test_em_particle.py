@@ -23,11 +23,11 @@ from embrl_jax import em
 from embrl_jax.elbo import particle_entropy
 from embrl_jax.filters.particle import bootstrap_particle_filter, trace_ancestors
 from tests import reference
-from tests.test_em import LINEAR, _data, _env
+from tests.linear_task import LINEAR, linear_data, linear_env
 
 Z = 4.5
 NUM, HORIZON = 16, 20
-_, BATCH = _data(21, NUM, HORIZON)
+_, BATCH = linear_data(21, NUM, HORIZON)
 TRUE = reference.to_ssm(LINEAR, jnp.float32)
 MARKOV = em.EMConfig(num_particles=256, num_smoothed=32)
 MARGINAL = dataclasses.replace(MARKOV, entropy_estimator="marginal")
@@ -115,7 +115,7 @@ def test_subsample_posterior_draws_distinct_paths_of_each_trajectory():
 # The stochastic M-step (EMConfig.m_step_samples): the gate's guarantee on its own draw
 
 _SUBSET = 8  # of MARKOV's 32 smoothed trajectories per batch trajectory
-_ENV = _env(LINEAR)  # the linear task as a POMDP, for em_init
+_ENV = linear_env(LINEAR)  # the linear task as a POMDP, for em_init
 _STEPPY = em.EMConfig(learning_rate=0.3, gate_tolerance=0.5, hidden=(16, 16))  # a step size far too large
 
 

@@ -18,6 +18,7 @@ import envs
 from embrl_jax import em, sample_trajectory
 from embrl_jax.config import TRAIN_EM
 from tests.compiling import optimized_jit
+from tests.configs import TINY
 
 GATE = 25.0  # d^2 ~ chi^2_2 on a clean reading: P(d^2 > 25) = exp(-12.5) = 3.7e-6
 CARTPOLE = envs.make("occluded_cartpole")  # R = 1e-4 I, Q = 1e-6 I
@@ -267,7 +268,6 @@ def test_a_non_finite_candidate_is_counted():
 def test_a_run_with_glitched_episodes_finishes_finite(outlier_threshold):
     from embrl_jax.train import Metrics, make_train
     from experiments.faults import glitching
-    from tests.test_train import TINY
 
     env = glitching(envs.make("pendulum", horizon=10), 0.02)  # every entry of a reading set to 100
     em_config = dataclasses.replace(TINY.em, outlier_threshold=outlier_threshold)

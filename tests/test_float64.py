@@ -10,7 +10,7 @@ import pytest
 import envs
 from embrl_jax.models import GaussianPolicy, LSTMCarry, RecurrentObservationModel, ResidualMLP, RewardMLP, ValueNetwork
 from embrl_jax.train import make_trainer
-from tests.test_train import TINY
+from tests.configs import TINY
 
 
 def _float_dtypes(tree):

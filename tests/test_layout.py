@@ -7,6 +7,9 @@
 - Library functions stay short and shallow: no function in ``embrl_jax/``
   has more than ``MAX_LINES`` lines of code (docstring, comments and blank
   lines not counted), and no function is nested more than two closures deep.
+- No test module imports another (``test_*.py``, also inside code a test
+  runs as a string): what several share lives in a helper module of
+  ``tests/``, so that a test file can be moved, renamed or run alone.
 """
 
 import ast
@@ -51,6 +54,33 @@ def _private_imports(path: pathlib.Path) -> list[str]:
 def test_no_cross_package_private_imports():
     found = [hit for package in PACKAGES for path in _sources(package) for hit in _private_imports(path)]
     assert not found, "private names imported across packages:\n" + "\n".join(found)
+
+
+def _is_test_module(module: str) -> bool:
+    parts = module.split(".")
+    return parts[0] == "tests" and any(part.startswith("test_") for part in parts[1:])
+
+
+def _test_module_imports(source: str) -> list[tuple[int, str]]:
+    """``(line, module)`` for each ``tests.…test_*`` module that ``source`` imports, also in its strings of code."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            found += [(node.lineno, node.module)] if _is_test_module(node.module) else []
+        elif isinstance(node, ast.Import):
+            found += [(node.lineno, alias.name) for alias in node.names if _is_test_module(alias.name)]
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str) and "import" in node.value:
+            try:  # a script that a test runs in a subprocess
+                found += [(node.lineno, module) for _, module in _test_module_imports(node.value)]
+            except SyntaxError:
+                pass
+    return found
+
+
+def test_no_test_module_imports_another():
+    found = [f"{path.relative_to(ROOT)}:{line} {module}" for path in sorted((ROOT / "tests").rglob("*.py"))
+             for line, module in _test_module_imports(path.read_text())]
+    assert not found, "test modules imported by other modules (move what they share to a helper):\n" + "\n".join(found)
 
 
 def _code_lines(node: ast.AST, source_lines: list[str]) -> int:

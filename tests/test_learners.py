@@ -14,7 +14,7 @@ from embrl_jax.filters.kalman import ekf_init, ekf_step
 from embrl_jax.learners import LEARNERS, METHODS, TRAINERS, make_learner
 from embrl_jax.train import TrainConfig, make_trainer
 from tests.em_learning import dataset
-from tests.test_train import TINY
+from tests.configs import TINY
 
 PAPER_METHODS = ("p-embrl", "ek-embrl", "ek-embrl-1", "ek-embrl-2", "po-1", "po-2", "tsr", "or", "ror", "dreamerv3")
 PRIOR = ("ek-embrl-1", "ek-embrl-2", "po-1", "po-2")  # need a task with prior models

@@ -19,38 +19,15 @@ measured over 5 seeds and 10 outer steps in the README's Fig. 1a (P-EMBRL 0.97
 of TSR's normalized return, OR -0.30).
 """
 
-import dataclasses
 
 import jax
-import numpy as np
 import pytest
 
 import envs
 from embrl_jax.rollout import random_return
-from embrl_jax.train import TrainConfig, make_train
-from tests.compiling import optimized_jit
-
-_DEFAULTS = TrainConfig()
-BUDGET = dataclasses.replace(_DEFAULTS, num_outer_steps=4, eval_episodes=16,
-                             em=dataclasses.replace(_DEFAULTS.em, weight_decay=3.0))  # the bars' setting, see above
-# P-EMBRL must end above BALANCES and OR below NO_BALANCE (tests/test_learning_or.py,
-# run on another worker), so P-EMBRL beats OR by more than 40 on this budget.
-NO_BALANCE = 10.0
-MARGIN = 40.0
+from tests.pendulum_learning import MARGIN, NO_BALANCE, late, learning_curve
 
 pytestmark = pytest.mark.slow
-
-
-def learning_curve(method: str) -> np.ndarray:
-    """Evaluation returns of ``method`` on pendulum over BUDGET's outer steps (seed 0)."""
-    env = envs.make("pendulum")
-    _, metrics = optimized_jit(make_train(env, dataclasses.replace(BUDGET, method=method)))(jax.random.key(0))
-    return np.asarray(metrics.eval_return)
-
-
-def late(curve) -> float:
-    """Mean evaluation return of the last two outer steps (one evaluation is 16 noisy episodes)."""
-    return float(np.mean(curve[-2:]))
 
 
 def test_p_embrl_learns_to_balance_through_its_filter():

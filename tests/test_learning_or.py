@@ -8,7 +8,7 @@ The two runs are separate files so that they train on separate workers.
 
 import pytest
 
-from tests.test_learning import NO_BALANCE, late, learning_curve
+from tests.pendulum_learning import NO_BALANCE, late, learning_curve
 
 pytestmark = pytest.mark.slow
 

@@ -1,7 +1,7 @@
 """``experiments.reproduce``: an entry end to end on a tiny budget, its files and columns, and its reruns.
 
 The end-to-end test trains Fig. 1f's TSR (through an EKF, known Q) on a
-5-step cart-pole with ``tests.test_train.TINY``'s settings, 2 seeds and 2
+5-step cart-pole with ``tests.configs.TINY``'s settings, 2 seeds and 2
 outer steps, in this process, then kills the run after its first outer step
 by hand (the rows and checkpoint of the second removed) and reruns the same
 command: it resumes to the same metrics.csv, and a third run trains and
@@ -23,8 +23,8 @@ import pytest
 
 from embrl_jax.cli import runs
 from experiments import reproduce
-from tests.test_cli import _snapshot, changed_settings
-from tests.test_train import TINY
+from tests.configs import TINY, changed_settings
+from tests.snapshots import snapshot
 
 
 def tiny_settings() -> list[str]:
@@ -98,11 +98,11 @@ def test_fig1f_writes_its_results_and_resumes(tmp_path, capsys, monkeypatch):
     # Finished: kept, nothing trained or rewritten in the run folders, and setup.json still names the commit
     # that trained the run, not the one that rewrote the results.
     trained = [s["commit"] for s in json.loads(_read(runs_root / "tsr" / reproduce.SESSIONS))["sessions"]]
-    before = _snapshot(root)
+    before = snapshot(root)
     monkeypatch.setattr(reproduce, "commit", lambda: "later")
     assert reproduce.main(argv) == 0
     assert "fig1f tsr: kept" in capsys.readouterr().out
-    assert _snapshot(root) == before
+    assert snapshot(root) == before
     setup = json.loads(_read(out / "fig1f" / "setup.json"))
     assert len(setup["commands"]) == 1
     assert setup["trained_at"] == {"tsr": list(dict.fromkeys(c or "unknown" for c in trained))}
@@ -111,17 +111,17 @@ def test_fig1f_writes_its_results_and_resumes(tmp_path, capsys, monkeypatch):
     # Other settings for the same run folder are refused before anything is written.
     with pytest.raises(SystemExit, match="holds a run with other settings"):
         reproduce.main([*argv, "--seeds", "3"])
-    assert _snapshot(root) == before
+    assert snapshot(root) == before
 
     # A fresh checkout has the committed results but no run folders: the method is kept from the results
     # folder, not trained again, and the folder keeps its numbers and commits.
-    results = _snapshot(out / "fig1f" / "metrics"), _read(out / "fig1f" / "summary.csv")
+    results = snapshot(out / "fig1f" / "metrics"), _read(out / "fig1f" / "summary.csv")
     shutil.rmtree(root)
     capsys.readouterr()
     assert reproduce.main(argv) == 0
     assert "fig1f tsr: kept from" in capsys.readouterr().out
     assert not (root / "fig1f" / "tsr").exists()
-    assert (_snapshot(out / "fig1f" / "metrics"), _read(out / "fig1f" / "summary.csv")) == results
+    assert (snapshot(out / "fig1f" / "metrics"), _read(out / "fig1f" / "summary.csv")) == results
     assert json.loads(_read(out / "fig1f" / "setup.json"))["trained_at"] == setup["trained_at"]
     # Under another setup the committed run does not count: it trains again.
     assert reproduce.committed_runs(str(out), "fig1f", reproduce.PANELS["fig1f"], {"seeds": 3}, 2, {"tsr": 2}) == {}

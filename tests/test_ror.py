@@ -14,7 +14,7 @@ from embrl_jax.learners import make_learner, regression, ror
 from embrl_jax.rollout import random_rollouts, run_policy
 from embrl_jax.train import TrainConfig, make_train, make_trainer
 from tests.compiling import optimized_jit
-from tests.test_train import TINY
+from tests.configs import TINY
 
 RTINY = dataclasses.replace(TINY, method="ror")
 CELL = TINY.em.hidden[0]  # the LSTM's width H

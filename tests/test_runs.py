@@ -9,7 +9,7 @@ import pytest
 from embrl_jax import em, ppo
 from embrl_jax.cli import driver, flags, plots, runs
 from embrl_jax.train import Metrics, TrainConfig
-from tests.test_train import TINY
+from tests.configs import TINY
 
 
 @pytest.mark.parametrize(

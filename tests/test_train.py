@@ -7,22 +7,10 @@ import numpy as np
 import pytest
 
 import envs
-from embrl_jax import em, ppo
 from embrl_jax.learners import make_learner
-from embrl_jax.train import Metrics, TrainConfig, make_train, make_trainer
+from embrl_jax.train import Metrics, make_train, make_trainer
 from envs.landmark_nav import LandmarkNav
-
-TINY = TrainConfig(
-    num_outer_steps=2,
-    trajectories_per_step=2,
-    buffer_capacity=4,
-    batch_size=2,
-    model_steps=1,
-    eval_episodes=2,
-    execution_particles=16,
-    em=em.EMConfig(num_particles=16, num_smoothed=4, em_iterations=1, m_steps=2, hidden=(8, 8)),
-    ppo=ppo.PPOConfig(num_envs=4, rollout_length=8, num_updates=2, num_epochs=1, num_minibatches=2, hidden_sizes=(8,)),
-)
+from tests.configs import TINY
 
 
 @pytest.fixture(scope="module")
