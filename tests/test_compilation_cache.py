@@ -1,7 +1,10 @@
 """The ``embrl`` command's persistent compilation cache (``embrl_jax.cli.command.enable_compilation_cache``).
 
-Each case runs in a fresh interpreter: JAX reads the cache folder once, and
-this session's own cache (``tests/conftest.py``) must not be disturbed.
+Which folder the command chooses is tested in this process, with JAX's
+setting saved and restored around each test (nothing compiles meanwhile, so
+the session's own cache, ``tests/conftest.py``, is not disturbed). That JAX
+then writes compiled programs there is tested once in a fresh interpreter,
+since JAX opens its cache folder once per process.
 """
 
 import os
@@ -9,53 +12,70 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import pytest
 
-pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m "not slow") does not
+from embrl_jax.cli.command import CACHE_VARIABLE, enable_compilation_cache
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
+
+@pytest.fixture
+def no_cache(monkeypatch):
+    """No cache folder set, as in a fresh interpreter without JAX_COMPILATION_CACHE_DIR; restored afterwards."""
+    saved = jax.config.jax_compilation_cache_dir
+    monkeypatch.delenv(CACHE_VARIABLE, raising=False)
+    jax.config.update("jax_compilation_cache_dir", None)
+    yield
+    jax.config.update("jax_compilation_cache_dir", saved)
+
+
+def test_cache_goes_where_asked_and_stays_off_with_none(no_cache, tmp_path):
+    assert enable_compilation_cache("none") is None and jax.config.jax_compilation_cache_dir is None
+    folder = tmp_path / "cache"
+    assert enable_compilation_cache(str(folder)) == str(folder)
+    assert folder.is_dir() and jax.config.jax_compilation_cache_dir == str(folder)
+
+
+def test_default_folder_follows_the_variables(no_cache, tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert enable_compilation_cache() == str(tmp_path / "xdg" / "embrl_jax" / "jax")
+    jax.config.update("jax_compilation_cache_dir", None)
+    monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path / "mine"))
+    assert enable_compilation_cache() == str(tmp_path / "mine")
+
+
+def test_jax_own_setting_is_kept(no_cache, tmp_path):
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "jax"))  # as JAX_COMPILATION_CACHE_DIR sets it
+    assert enable_compilation_cache(str(tmp_path / "ignored")) == str(tmp_path / "jax")
+    assert not (tmp_path / "ignored").exists()
+
+
+def test_a_folder_that_cannot_be_made_leaves_the_cache_off(no_cache, tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert enable_compilation_cache(str(blocker / "cache")) is None
+    assert jax.config.jax_compilation_cache_dir is None
+    assert "compilation cache off" in capsys.readouterr().err
+
+
 _SCRIPT = textwrap.dedent(
     """
-    import os, sys
+    import sys
     import jax, jax.numpy as jnp
     from embrl_jax.cli.command import enable_compilation_cache
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    used = enable_compilation_cache(sys.argv[1] if sys.argv[1] != "-" else None)
-    print("USED", used)
+    enable_compilation_cache(sys.argv[1])
     jax.jit(lambda x: jnp.sin(x) @ x.T)(jnp.ones((3, 3))).block_until_ready()
     """
 )
 
 
-def _run(arg, **env):
-    clean = {k: v for k, v in os.environ.items() if k not in ("EMBRL_JAX_COMPILATION_CACHE", "JAX_COMPILATION_CACHE_DIR")}
-    out = subprocess.run(
-        [sys.executable, "-c", _SCRIPT, arg], cwd=ROOT, env={**clean, **env}, capture_output=True, text=True, timeout=120
-    )
-    assert out.returncode == 0, out.stderr
-    return out.stdout.split("USED ")[1].strip(), out.stderr
-
-
-def test_cache_is_written_where_asked_and_off_with_none(tmp_path):
+@pytest.mark.slow  # a fresh interpreter: the full suite runs it, the fast tier (-m "not slow") does not
+def test_a_fresh_process_writes_its_programs_into_the_folder(tmp_path):
+    clean = {k: v for k, v in os.environ.items() if k not in (CACHE_VARIABLE, "JAX_COMPILATION_CACHE_DIR")}
     folder = tmp_path / "cache"
-    used, _ = _run(str(folder))
-    assert used == str(folder) and any(folder.iterdir())
-    used, _ = _run("none")
-    assert used == "None"
-
-
-def test_default_folder_follows_the_variables_and_keeps_jax_own_setting(tmp_path):
-    used, _ = _run("-", XDG_CACHE_HOME=str(tmp_path / "xdg"))
-    assert used == str(tmp_path / "xdg" / "embrl_jax" / "jax") and any((tmp_path / "xdg" / "embrl_jax" / "jax").iterdir())
-    used, _ = _run("-", EMBRL_JAX_COMPILATION_CACHE=str(tmp_path / "mine"))
-    assert used == str(tmp_path / "mine")
-    used, _ = _run(str(tmp_path / "ignored"), JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax"))
-    assert used == str(tmp_path / "jax") and not (tmp_path / "ignored").exists()
-
-
-def test_a_folder_that_cannot_be_made_leaves_the_cache_off(tmp_path):
-    blocker = tmp_path / "file"
-    blocker.write_text("not a folder")
-    used, err = _run(str(blocker / "cache"))
-    assert used == "None" and "compilation cache off" in err
+    out = subprocess.run([sys.executable, "-c", _SCRIPT, str(folder)], cwd=ROOT, env=clean,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert any(folder.iterdir())

@@ -421,6 +421,23 @@ def test_ppo_train_vmaps_over_seeds():
     assert not np.allclose(infos.value_loss[0], infos.value_loss[1])
 
 
+def test_ppo_train_discounts_with_the_configs_gamma_and_lambda(monkeypatch):
+    # Every GAE ppo_train computes uses the configuration's gamma and lambda: a loop that passed the
+    # defaults (0.99, 0.95) or swapped them would train on other advantages, and no other test sees it.
+    seen = []
+
+    def spy(rewards, values, dones, gamma, lam):
+        seen.append((gamma, lam))
+        return gae(rewards, values, dones, gamma, lam)
+
+    monkeypatch.setattr(ppo, "gae", spy)
+    mdp = _linear_mdp()
+    config = _small_config(num_updates=1, gamma=0.7, gae_lambda=0.4)
+    state = ppo_init(jax.random.PRNGKey(0), config, obs_dim=1, action_dim=1)
+    jax.jit(lambda k, s: ppo_train(k, s, mdp, config))(jax.random.PRNGKey(1), state)
+    assert seen and all(args == (0.7, 0.4) for args in seen), seen
+
+
 def test_ppo_train_runs_in_float64(x64):
     mdp = _linear_mdp()
     config = _small_config(num_updates=1, normalize_observations=True)
