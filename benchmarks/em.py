@@ -45,6 +45,7 @@ from embrl_jax.config import TRAIN_EM
 from embrl_jax.filters.particle import backward_simulation_smoother, bootstrap_particle_filter
 from embrl_jax.offline import collect_dataset
 from embrl_jax.rollout import rollout
+from embrl_jax.learners import regression
 
 
 def _rollouts(env, num, horizon):
@@ -79,7 +80,7 @@ def ratio_table(repeats: int, samples=(None, 16, 8, 4)) -> None:
     key = jax.random.key(2)
     fns, compile_times = {}, {}
     state = em.em_init(jax.random.key(1), env, base)
-    tsr = jax.jit(lambda k, s: em.regression_step(k, s, episodes.states, data.actions, data.rewards, base, False))
+    tsr = jax.jit(lambda k, s: regression.regression_step(k, s, episodes.states, data.actions, data.rewards, base, False))
     compile_times["tsr"], compiled = compile_seconds(tsr, key, state)
     fns["tsr"] = lambda c=compiled: c(key, state)
     for k in samples:

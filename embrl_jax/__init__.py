@@ -11,7 +11,7 @@ from embrl_jax.elbo import (
     particle_observation_terms,
     weighted_particle_entropy,
 )
-from embrl_jax.em import Batch, EMConfig, EMInfo, EMState, em_init, model_learning_step, regression_step
+from embrl_jax.em import Batch, EMConfig, EMInfo, EMState, em_init, model_learning_step
 from embrl_jax.filters.kalman import (
     GaussianBelief,
     GaussianFilterResult,
@@ -37,6 +37,7 @@ from embrl_jax.ssm import GaussianSSM, Trajectory, log_joint, sample_trajectory
 from embrl_jax.task import POMDP, TaskTrajectory, check_task
 from embrl_jax.filters.online import OnlineFilter
 from embrl_jax.learners import LEARNERS, METHODS, ModelLearner
+from embrl_jax.learners.regression import regression_step
 from embrl_jax.train import Metrics, TrainConfig, Trainer, TrainState, make_train, make_trainer
 
 try:

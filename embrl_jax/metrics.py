@@ -9,7 +9,10 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+
+from embrl_jax import models
 
 
 class Metrics(NamedTuple):
@@ -38,3 +41,24 @@ class Metrics(NamedTuple):
     eval_abs_action: jax.Array = np.float32(np.nan)  # mean |action| of the evaluation episodes (clipped actions)
     # fraction of the evaluation episodes' action entries at a bound of the action box (saturated policy)
     eval_saturation: jax.Array = np.float32(np.nan)
+
+
+def one_step_error(
+    dynamics: models.DynamicsParams, states: jax.Array, actions: jax.Array, true_next: jax.Array | None = None
+) -> jax.Array:
+    """Mean squared one-step prediction error of the learned mean map on true states.
+
+    Args:
+      dynamics: parameters.
+      states: ``(B, T+1, D)`` true states.
+      actions: ``(B, T, A)``.
+      true_next: optional ``(B, T, D)`` noise-free targets ``f(s_t, a_t)``
+        (default: the observed ``s_{t+1}``, which includes transition noise).
+
+    Returns:
+      ``()``: mean over trajectories, steps and state dimensions.
+    """
+    f = models.transition_fn(dynamics)
+    pred = jax.vmap(jax.vmap(f))(states[:, :-1], actions)
+    target = states[:, 1:] if true_next is None else true_next
+    return jnp.mean((pred - target) ** 2)

@@ -22,6 +22,9 @@ Gaussian (``action_distribution``, ``distrax``) with a state-dependent mean
 and a state-independent log standard deviation. The architecture is read
 back from the parameter shapes (``policy_net``, ``value_net``,
 ``input_dim``), so code that holds only the parameters needs no config.
+
+Length: about 570 lines: the networks of every method share the MLP, its
+initialization and the float type, so they stay in one module.
 """
 
 from __future__ import annotations

@@ -44,7 +44,7 @@ from embrl_jax.config import TRAIN_PPO, TrainConfig
 from embrl_jax.learners import make_learner
 from embrl_jax.rollout import run_policy
 from embrl_jax.task import TaskTrajectory
-from embrl_jax.train import TrainState, _learn_and_optimize, estimation_error, policy_episodes
+from embrl_jax.train import TrainState, learn_and_optimize, estimation_error, policy_episodes
 
 OFFLINE_MODEL_STEPS = 50
 """Model-learning steps of an offline run: a default ``TrainConfig`` run's total (10 outer steps x 5)."""
@@ -228,7 +228,7 @@ def make_offline(
         model = jax.custom_batching.sequential_vmap(learner.init)(key_model)
         policy = ppo.ppo_init(key_policy, config.ppo, learner.policy_dim, env.action_dim, learner.policy_angle_dims)
         start = TrainState(model, policy, buf, key, jnp.zeros((), jnp.int32))
-        model, policy, infos, ppo_info = _learn_and_optimize(key_learn, key_ppo, learner, config, start, buf)
+        model, policy, infos, ppo_info = learn_and_optimize(key_learn, key_ppo, learner, config, start, buf)
         evals = policy_episodes(key_eval, env, executor, model, policy, config.eval_episodes)
         metrics = OfflineMetrics(
             returns=jnp.sum(evals.rewards, axis=-1),

@@ -69,6 +69,11 @@ vmaps over seeds (``jax.vmap`` over ``key`` and ``state``).
 ``PPOConfig`` (defined in ``embrl_jax.config``) and ``orthogonal_init``
 (``embrl_jax.models``) are re-exported here, where the package's users have
 reached them.
+
+Length: about 830 lines, one algorithm in sections that build on each other
+(observation normalizer, containers, GAE and losses, rollout and update,
+training and evaluation); each part is a public function tested on its
+own, and the loop needs all of them.
 """
 
 from __future__ import annotations

@@ -106,8 +106,19 @@ def action_diagnostics(env, evals: Execution) -> tuple[jax.Array, jax.Array]:
     return jnp.mean(jnp.abs(evals.actions)), jnp.mean(at_bound.astype(evals.actions.dtype))
 
 
-def _learn_and_optimize(key_model, key_ppo, learner: ModelLearner, config: TrainConfig, state: TrainState, buf):
+def learn_and_optimize(key_model, key_ppo, learner: ModelLearner, config: TrainConfig, state: TrainState, buf):
     """``model_steps`` model-learning steps on buffer batches and PPO in the learned model, as ``policy_updates`` says.
+
+    One outer step's learning without its data collection (Algorithm 1 lines
+    7-16): ``train``'s outer step and the offline protocol
+    (``embrl_jax.offline``) share it.
+
+    Args:
+      key_model, key_ppo: PRNG keys of the model steps and of PPO.
+      learner: the method's ``ModelLearner``.
+      config: ``model_steps``, ``batch_size``, ``policy_updates``, ``ppo``.
+      state: the ``TrainState`` whose model and policy are trained.
+      buf: the replay buffer the batches are drawn from.
 
     Returns:
       ``(model state, policy state, LearnInfo (model_steps,), the last PPO call's PPOInfo)``.
@@ -177,7 +188,7 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
         data = episodes(key_collect, state, config.trajectories_per_step, config.exploration_cov).trajectory()
         buf = replay.buffer_add(state.buffer, data)
 
-        model_state, policy_state, infos, ppo_info = _learn_and_optimize(key_model, key_ppo, learner, config, state, buf)
+        model_state, policy_state, infos, ppo_info = learn_and_optimize(key_model, key_ppo, learner, config, state, buf)
         new_state = TrainState(model_state, policy_state, buf, key, state.outer_step + 1)
         evals = episodes(key_eval, new_state, config.eval_episodes, None)
         abs_action, saturation = action_diagnostics(env, evals)

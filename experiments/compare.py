@@ -44,7 +44,7 @@ def interval(values):
     return float(mean), float(half) if len(values) > 1 else float("nan")
 
 
-def _read(path: str, setup: dict) -> dict:
+def read_results(path: str, setup: dict) -> dict:
     """The results already in ``path`` for the same setup (empty if none; an error if the setup differs)."""
     if not os.path.exists(path):
         return {}
@@ -55,14 +55,15 @@ def _read(path: str, setup: dict) -> dict:
     return data
 
 
-def _write(path: str, data: dict) -> None:
+def write_results(path: str, data: dict) -> None:
+    """``data`` as JSON at ``path``, written to a temporary file first so that a killed run leaves the old one."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     with open(path + ".tmp", "w") as f:
         json.dump(data, f, indent=1)
     os.replace(path + ".tmp", path)
 
 
-def _config(method: str, overrides: dict, outer_steps: int | None) -> TrainConfig:
+def method_config(method: str, overrides: dict, outer_steps: int | None) -> TrainConfig:
     """``TrainConfig(method=method)`` with the ``--set`` settings (``experiments.parse_settings``) and outer steps."""
     config = with_settings(TrainConfig(method=method), overrides)
     return dataclasses.replace(config, num_outer_steps=outer_steps) if outer_steps else config
@@ -86,7 +87,7 @@ def main():
     setup = {"env": args.env, "seeds": args.seeds, "outer_steps": args.outer_steps}
     if overrides:
         setup["settings"] = sorted(args.set)
-    previous = _read(out, setup)
+    previous = read_results(out, setup)
     env = envs.make(args.env)
     keys = jax.random.split(jax.random.key(0), args.seeds)
     rand = float(random_return(env, jax.random.key(123), 64))
@@ -96,7 +97,7 @@ def main():
         if method in results:
             print(f"{method}: kept from {out}", flush=True)
             continue
-        config = _config(method, overrides, args.outer_steps)
+        config = method_config(method, overrides, args.outer_steps)
         start = time.perf_counter()
         _, metrics = jax.jit(jax.vmap(make_train(env, config)))(keys)
         final = np.asarray(metrics.eval_return)[:, -1]
@@ -109,7 +110,7 @@ def main():
             "seconds": time.perf_counter() - start,
         }
         print(method, results[method], flush=True)
-        _write(out, {**record, "random_return": rand, "results": results})
+        write_results(out, {**record, "random_return": rand, "results": results})
     tsr = np.mean(results["tsr"]["final_returns"]) if "tsr" in results else None
     print(f"\n{args.env}: {args.seeds} seeds, random policy return {rand:.1f}; machine: {machine()}\n")
     print("| method | final return (mean ± 95% CI) | normalized | model error | estimation error | wall (s, all seeds) |")

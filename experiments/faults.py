@@ -36,7 +36,7 @@ from benchmarks.timing import machine
 from embrl_jax.cli.plots import Curve, draw_curves
 from embrl_jax.train import make_train
 from experiments import command_line, parse_settings
-from experiments.compare import _config, _read, _write, interval
+from experiments.compare import method_config, read_results, write_results, interval
 
 GLITCH_VALUE = 100.0  # far outside every task's observation range: a stuck or overflowing sensor
 
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
              "glitch_value": GLITCH_VALUE}
     if overrides:
         setup["settings"] = sorted(args.set)
-    previous = _read(path, setup)
+    previous = read_results(path, setup)
     command = command_line("faults", argv)
     record = {"setup": setup, "commands": [*previous.get("commands", []), command], "machine": machine()}
     results = previous.get("results", {})
@@ -103,7 +103,7 @@ def main(argv=None) -> int:
             if name in results:
                 print(f"{name}: kept", flush=True)
                 continue
-            config = _config(method, overrides, None)
+            config = method_config(method, overrides, None)
             threshold = args.threshold if gate else None
             config = dataclasses.replace(config, em=dataclasses.replace(config.em, outlier_threshold=threshold))
             start = time.perf_counter()
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
                 "seconds": time.perf_counter() - start,
             }
             print(name, f"final {interval(returns[:, -1])}", flush=True)
-            _write(path, {**record, "results": results})
+            write_results(path, {**record, "results": results})
     write_summary(out, setup, record, results, methods)
     return 0
 

@@ -24,10 +24,11 @@ import numpy as np
 
 import envs
 from benchmarks.timing import machine
-from embrl_jax import em
+from embrl_jax import em, metrics
 from embrl_jax.config import TRAIN_EM
 from embrl_jax.rollout import rollout
 from embrl_jax.stats import mean_interval
+from embrl_jax.learners import regression
 
 
 def _episodes(env, num: int, seed: int):
@@ -43,7 +44,7 @@ def _learner(env, data, config, steps: int, tsr: bool):
         key_batch, key_step = jax.random.split(key)
         idx = jax.random.choice(key_batch, data.actions.shape[0], (16,), replace=False)
         if tsr:
-            return em.regression_step(key_step, state, data.states[idx], data.actions[idx], data.rewards[idx],
+            return regression.regression_step(key_step, state, data.states[idx], data.actions[idx], data.rewards[idx],
                                       config, False)
         batch = em.Batch(data.observations[idx], data.actions[idx], data.rewards[idx])
         return em.model_learning_step(key_step, state, batch, env, config)
@@ -65,8 +66,8 @@ def _measure(env, train, test, config, steps, seeds, tsr=False):
     states, infos = jax.block_until_ready(compiled(keys))
     seconds = time.perf_counter() - start
     clean_next = jax.vmap(jax.vmap(env.true_ssm().transition_fn))(test.states[:, :-1], test.actions)
-    error = jax.vmap(lambda d: em.one_step_error(d, test.states, test.actions, clean_next))(states.dynamics)
-    noisy = jax.vmap(lambda d: em.one_step_error(d, test.states, test.actions))(states.dynamics)
+    error = jax.vmap(lambda d: metrics.one_step_error(d, test.states, test.actions, clean_next))(states.dynamics)
+    noisy = jax.vmap(lambda d: metrics.one_step_error(d, test.states, test.actions))(states.dynamics)
     return np.asarray(error), np.asarray(noisy), np.asarray(infos.elbo_after[:, -1]), compile_s, seconds
 
 

@@ -50,9 +50,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from embrl_jax import em, models
+from embrl_jax import em, metrics, models
 from embrl_jax.filters.kalman import extended_kalman_filter
 from embrl_jax.rollout import random_rollouts
+from embrl_jax.learners import regression
 from experiments import positive_int
 
 METHODS = ("ek-embrl", "p-embrl", "tsr", "or", "oracle")
@@ -75,11 +76,11 @@ def learn(env, method: str, config: em.EMConfig, train, test, clean, steps: int,
         idx = jax.random.choice(key_batch, num, (batch_size,), replace=False)
         if method in ("tsr", "or"):
             inputs = train.states if method == "tsr" else train.observations
-            state, info = em.regression_step(key_step, state, inputs[idx], train.actions[idx], train.rewards[idx], config, False)
+            state, info = regression.regression_step(key_step, state, inputs[idx], train.actions[idx], train.rewards[idx], config, False)
         else:
             batch = em.Batch(train.observations[idx], train.actions[idx], train.rewards[idx])
             state, info = em.model_learning_step(key_step, state, batch, env, config, prior_ssm=prior)
-        return state, (em.one_step_error(state.dynamics, test.states, test.actions, clean), info.q_diag)
+        return state, (metrics.one_step_error(state.dynamics, test.states, test.actions, clean), info.q_diag)
 
     @jax.jit
     def run(key):

@@ -79,8 +79,8 @@ def diagnose(args) -> dict[str, np.ndarray]:
     env = envs.make(table3.TASK)
     config = table3.config(args, args.method)
     ids = args.run_ids
-    data = table3._dataset(env, env, args.dataset, args.trajectories)
-    keys = table3._run_keys(args.dataset, max(ids) + 1)[jnp.asarray(ids)]
+    data = table3.make_dataset(env, env, args.dataset, args.trajectories)
+    keys = table3.run_keys(args.dataset, max(ids) + 1)[jnp.asarray(ids)]
     states, metrics = jax.jit(jax.vmap(make_offline(env, config), in_axes=(0, None)))(keys, data)
     learner = make_learner(env, config)
     truth = make_learner(env, dataclasses.replace(config, method="true-model"))

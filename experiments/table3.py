@@ -353,12 +353,14 @@ def markdown(summary: list[dict], title: str, notes: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _dataset(env, learn_env, index: int, num: int):
+def make_dataset(env, learn_env, index: int, num: int):
+    """Dataset ``index``: ``num`` episodes of ``env`` under the base policy (prealigned for ``learn_env`` if it differs)."""
     data = jax.jit(lambda k: collect_dataset(k, env, num, BASE_ACTION, NOISE_COV))(jax.random.fold_in(jax.random.key(0), index))
     return data if learn_env is env else jax.jit(lambda d: prealign(learn_env, d))(data)
 
 
-def _run_keys(dataset: int, runs: int) -> jax.Array:
+def run_keys(dataset: int, runs: int) -> jax.Array:
+    """``(runs,)`` keys of the runs on ``dataset``, the same for every method."""
     base = jax.random.fold_in(jax.random.key(1), dataset)
     return jnp.stack([jax.random.fold_in(base, r) for r in range(runs)])
 
@@ -398,11 +400,11 @@ def run(args, arms: dict[str, TrainConfig], title: str, default_out: str, comman
                 continue
             _note_machine(record)  # before the block writes rows
             _write_json(os.path.join(out, "setup.json"), record)
-            data = _dataset(env, learn_env, d, args.trajectories) if data is None else data
+            data = make_dataset(env, learn_env, d, args.trajectories) if data is None else data
             if name not in compiled:
                 compiled[name] = jax.jit(jax.vmap(make_offline(env, cfg, learn_env), in_axes=(0, None)))
             start = time.perf_counter()
-            _, metrics = compiled[name](_run_keys(d, runs), data)
+            _, metrics = compiled[name](run_keys(d, runs), data)
             metrics = jax.block_until_ready(metrics)
             wall = time.perf_counter() - start
             new_runs, new_steps = _block_rows(d, name, cfg, metrics, wall, code)

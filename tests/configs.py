@@ -1,22 +1,12 @@
 """Shared test configurations: the smallest ``TrainConfig`` that runs every part of Algorithm 1, and its flags."""
 
-from embrl_jax import em, ppo
 from embrl_jax.cli import flags
 from embrl_jax.train import TrainConfig
 
-# Two outer steps on 2 trajectories, 16 particles and 8-unit networks: compiles and runs in seconds,
-# learns nothing. Tests of the loop's mechanics (shapes, determinism, resume, flags) use it.
-TINY = TrainConfig(
-    num_outer_steps=2,
-    trajectories_per_step=2,
-    buffer_capacity=4,
-    batch_size=2,
-    model_steps=1,
-    eval_episodes=2,
-    execution_particles=16,
-    em=em.EMConfig(num_particles=16, num_smoothed=4, em_iterations=1, m_steps=2, hidden=(8, 8)),
-    ppo=ppo.PPOConfig(num_envs=4, rollout_length=8, num_updates=2, num_epochs=1, num_minibatches=2, hidden_sizes=(8,)),
-)
+# TINY: two outer steps on 2 trajectories, 16 particles and 8-unit networks; compiles and runs in
+# seconds and learns nothing. Tests of the loop's mechanics (shapes, determinism, resume, flags) use
+# it. It is defined with the fixed-seed fingerprint of every method (experiments/fingerprint.py).
+from experiments.fingerprint import TINY
 
 
 def changed_settings(config: TrainConfig = TINY) -> list[tuple]:

@@ -5,6 +5,7 @@ import functools
 import jax
 
 from embrl_jax import em
+from embrl_jax.learners import regression
 from embrl_jax.rollout import rollout
 from tests.compiling import optimized_jit
 
@@ -34,15 +35,15 @@ def learn(method, env, data, config, steps, batch_size=16):
 
 
 @functools.partial(optimized_jit, static_argnums=(4, 5, 6, 7, 8, 9))
-def _run(key, inputs, actions, rewards, regression, env, config, steps, batch_size, state_dim):
+def _run(key, inputs, actions, rewards, regress, env, config, steps, batch_size, state_dim):
     num = actions.shape[0]
 
     def _step(state, key):
         """One model-learning step on a random batch."""
         key_batch, key_step = jax.random.split(key)
         idx = jax.random.choice(key_batch, num, (batch_size,), replace=False)
-        if regression:
-            return em.regression_step(key_step, state, inputs[idx], actions[idx], rewards[idx], config, False)
+        if regress:
+            return regression.regression_step(key_step, state, inputs[idx], actions[idx], rewards[idx], config, False)
         return em.model_learning_step(key_step, state, em.Batch(inputs[idx], actions[idx], rewards[idx]), env, config)
 
     key_init, key_steps = jax.random.split(key)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import envs
-from embrl_jax import checkpoint, em, models
+from embrl_jax import checkpoint, em, metrics, models
 from embrl_jax.learners import regression, ror
 from embrl_jax.rollout import random_rollouts
 from tests.compiling import optimized_jit
@@ -96,7 +96,7 @@ def test_angle_dims_survive_vmap_the_optimizer_and_a_checkpoint(tmp_path):
     config = em.EMConfig(hidden=(8, 8), angle_features=True, em_iterations=1, m_steps=2)
     data = random_rollouts(CARTPOLE, jax.random.key(0), 4)
     init = jax.vmap(lambda k: em.em_init(k, CARTPOLE, config))
-    step = jax.vmap(lambda k, s: em.regression_step(k, s, data.states, data.actions, data.rewards, config, False))
+    step = jax.vmap(lambda k, s: regression.regression_step(k, s, data.states, data.actions, data.rewards, config, False))
     states = jax.jit(init)(jax.random.split(jax.random.key(1), 2))
     stepped, _ = jax.jit(step)(jax.random.split(jax.random.key(2), 2), states)
     assert stepped.dynamics.angle_dims == (1,)
@@ -125,12 +125,12 @@ def test_tsr_fits_the_cartpole_with_angle_features_and_not_without():
     def fit(config):
         def _step(state, key):
             idx = jax.random.choice(key, 32, (16,), replace=False)
-            state, _ = em.regression_step(key, state, train.states[idx], train.actions[idx], train.rewards[idx],
+            state, _ = regression.regression_step(key, state, train.states[idx], train.actions[idx], train.rewards[idx],
                                           config, False)  # fmt: skip
             return state, None
 
         state, _ = jax.lax.scan(_step, em.em_init(jax.random.key(1), CARTPOLE, config), jax.random.split(jax.random.key(2), 10))
-        return em.one_step_error(state.dynamics, test.states, test.actions, clean)
+        return metrics.one_step_error(state.dynamics, test.states, test.actions, clean)
 
     config = em.EMConfig(hidden=(32, 32), em_iterations=3, m_steps=10)
     errors = optimized_jit(lambda: jnp.stack([fit(config), fit(dataclasses.replace(config, angle_features=True))]))()

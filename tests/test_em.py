@@ -7,7 +7,7 @@ import numpy as np
 import optax
 import pytest
 
-from embrl_jax import em, models
+from embrl_jax import em, metrics, models
 from embrl_jax.filters.kalman import extended_kalman_filter, extended_kalman_smoother
 from tests import reference
 from tests.compiling import optimized_jit
@@ -97,7 +97,7 @@ def test_ek_embrl_identifies_a_linear_gaussian_system():
 
         lls = [mean_log_lik(models.dynamics_ssm(start_dynamics, env)), mean_log_lik(reference.to_ssm(LINEAR, jnp.float32)),
                mean_log_lik(models.dynamics_ssm(dynamics, env))]  # fmt: skip
-        errors = [em.one_step_error(dynamics, states, batch.actions), em.one_step_error(dynamics, states, batch.actions, clean)]
+        errors = [metrics.one_step_error(dynamics, states, batch.actions), metrics.one_step_error(dynamics, states, batch.actions, clean)]
         return lls, errors, jnp.diag(models.noise_cov(dynamics))
 
     start_dynamics = em.em_init(jax.random.key(0), env, config).dynamics

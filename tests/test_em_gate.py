@@ -66,7 +66,7 @@ def test_first_m_step_after_an_e_step_is_gated_on_f():
         f_new = -loss_fn(state_1.dynamics) * (HORIZON + 1) + entropy  # F(q1, phi1)
         m0 = em.MStepState(state_1.dynamics, state_1.opt_state, state_1.step_scale, jnp.asarray(True), jnp.zeros(()))
         update = lambda **kw: em.gated_update(
-            m0, loss_fn, em._dynamics_optimizer(_F_CONFIG), _F_CONFIG, jnp.asarray(True), HORIZON, **kw
+            m0, loss_fn, em.dynamics_optimizer(_F_CONFIG), _F_CONFIG, jnp.asarray(True), HORIZON, **kw
         )[1]
         return f_new, update(), update(reference=f_previous - entropy)
 
@@ -94,7 +94,7 @@ _BIG_STEP = em.EMConfig(estimator="ekf", m_steps=10, learning_rate=0.3, gate_tol
 def _m_loop(key):
     """Gated M-steps with a step size far too large, on a fixed posterior."""
     dynamics = em.em_init(key, ENV, _BIG_STEP).dynamics
-    optimizer = em._dynamics_optimizer(_BIG_STEP)
+    optimizer = em.dynamics_optimizer(_BIG_STEP)
     posterior = _posterior(dynamics, _BIG_STEP)
     loss_fn = _loss_fn(posterior)
     m0 = em.MStepState(dynamics, optimizer.init(dynamics), jnp.ones(()), jnp.asarray(True), jnp.zeros(()))
@@ -125,7 +125,7 @@ def test_accepted_m_steps_never_lower_q_and_a_rejection_stops_and_halves():
 
 def test_update_is_scaled_by_step_scale_which_grows_back():
     dynamics = em.em_init(jax.random.key(4), ENV, _BIG_STEP).dynamics
-    optimizer = em._dynamics_optimizer(_BIG_STEP)
+    optimizer = em.dynamics_optimizer(_BIG_STEP)
     loss_fn = _loss_fn(_posterior(dynamics, _BIG_STEP))
 
     @jax.jit
@@ -168,7 +168,7 @@ def test_gate_steps_turns_gating_off_after_k_steps():
 
 def test_a_non_finite_candidate_is_rejected_even_ungated():
     dynamics = em.em_init(jax.random.key(6), ENV, _BIG_STEP).dynamics
-    optimizer = em._dynamics_optimizer(_BIG_STEP)
+    optimizer = em.dynamics_optimizer(_BIG_STEP)
     start = dynamics.chol_raw[0, 0]
     # Finite at the current parameters, NaN anywhere else.
     loss_fn = lambda d: jnp.sum(d.chol_raw**2) + jnp.where(d.chol_raw[0, 0] == start, 0.0, jnp.nan)
@@ -186,7 +186,7 @@ def test_stochastic_m_steps_gate_on_the_same_draw():
     # deterministic ones: same parameters, same gains, all accepted.
     config = dataclasses.replace(_BIG_STEP, learning_rate=1e-3)
     dynamics = em.em_init(jax.random.key(5), ENV, config).dynamics
-    optimizer = em._dynamics_optimizer(config)
+    optimizer = em.dynamics_optimizer(config)
     loss_fn = _loss_fn(_posterior(dynamics, config))
     noisy = lambda d, key: loss_fn(d) + 100.0 * jax.random.uniform(key) / (HORIZON + 1)
     m0 = em.MStepState(dynamics, optimizer.init(dynamics), jnp.ones(()), jnp.asarray(True), jnp.zeros(()))

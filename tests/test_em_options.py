@@ -11,6 +11,7 @@ import pytest
 
 from embrl_jax import em, models
 from embrl_jax.filters.kalman import extended_kalman_smoother
+from embrl_jax.learners import regression
 from tests.linear_task import LINEAR, linear_data, linear_env
 
 _, BATCH = linear_data(12, 6, 15)
@@ -58,7 +59,7 @@ def test_known_noise_is_fixed_in_regression_too_and_needs_the_task_noise():
     state = em.em_init(jax.random.key(0), env, _KNOWN)
     states, _ = linear_data(12, 6, 15)
     inputs = jnp.asarray(states, jnp.float32)
-    step = jax.jit(lambda s: em.regression_step(jax.random.key(1), s, inputs, BATCH.actions, BATCH.rewards, _KNOWN, False))
+    step = jax.jit(lambda s: regression.regression_step(jax.random.key(1), s, inputs, BATCH.actions, BATCH.rewards, _KNOWN, False))
     new_state, _ = step(state)
     np.testing.assert_array_equal(new_state.dynamics.chol_raw, state.dynamics.chol_raw)
     assert not np.allclose(jax.tree.leaves(new_state.dynamics.net)[0], jax.tree.leaves(state.dynamics.net)[0])

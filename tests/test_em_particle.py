@@ -132,7 +132,7 @@ def _subset_q(dynamics, posterior, key):
 @jax.jit
 def _stochastic_updates(posterior, keys, scales, gate_on):
     """One gated update per (seed and draw, step scale) on the stochastic loss, as the particle M-step takes it."""
-    optimizer = em._dynamics_optimizer(_STEPPY)
+    optimizer = em.dynamics_optimizer(_STEPPY)
 
     def one(key, scale):
         key_init, key_draw, key_other = jax.random.split(key, 3)

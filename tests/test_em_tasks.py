@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import envs
-from embrl_jax import em
+from embrl_jax import em, metrics
 from tests.em_learning import dataset as _dataset
 from tests.em_learning import learn as _learn
 
@@ -33,8 +33,8 @@ def test_p_embrl_model_beats_observation_regression_on_pendulum(pendulum):
     errors, noisy = {}, {}
     for method in ("pf", "or", "tsr"):
         state, infos = _learn(method, env, train, config, steps=10)
-        errors[method] = float(em.one_step_error(state.dynamics, test.states, test.actions, clean))
-        noisy[method] = float(em.one_step_error(state.dynamics, test.states, test.actions))
+        errors[method] = float(metrics.one_step_error(state.dynamics, test.states, test.actions, clean))
+        noisy[method] = float(metrics.one_step_error(state.dynamics, test.states, test.actions))
         assert np.all(np.isfinite(np.asarray(infos.m_loss)))
         if method == "pf":
             assert float(jnp.mean(infos.accept_rate)) > 0.5

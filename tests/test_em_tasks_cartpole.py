@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import pytest
 
 import envs
-from embrl_jax import em, models
+from embrl_jax import em, metrics, models
 from embrl_jax.filters.kalman import extended_kalman_smoother
 from tests.em_learning import dataset as _dataset
 
@@ -50,7 +50,7 @@ def test_prior_assisted_e_steps_on_occluded_cartpole():
             return jax.lax.scan(_step, state, jax.random.split(key, 15))
 
         state, _ = run(jax.random.key(2))
-        errors[name] = float(em.one_step_error(state.dynamics, data.states, data.actions, clean))
+        errors[name] = float(metrics.one_step_error(state.dynamics, data.states, data.actions, clean))
     # Measured at XLA's quick level: 0.152 with the prior vs 0.208 from scratch (0.73x; at the default level
     # about 0.18 vs 0.27).
     assert errors["prior"] < 0.85 * errors["scratch"], errors

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import envs
-from embrl_jax import em
+from embrl_jax import em, metrics
 from embrl_jax.rollout import rollout
 from tests.em_learning import learn as _learn
 
@@ -30,8 +30,8 @@ def test_ek_embrl_model_beats_observation_regression_on_diff_drive():
     errors, noisy = {}, {}
     for method in ("ekf", "or", "tsr"):
         state, infos = _learn(method, env, train, config, steps=20)
-        errors[method] = float(em.one_step_error(state.dynamics, test.states, test.actions, clean))
-        noisy[method] = float(em.one_step_error(state.dynamics, test.states, test.actions))
+        errors[method] = float(metrics.one_step_error(state.dynamics, test.states, test.actions, clean))
+        noisy[method] = float(metrics.one_step_error(state.dynamics, test.states, test.actions))
         assert np.all(np.isfinite(np.asarray(infos.m_loss)))
     # One-step error against the true next states, noise included (the error
     # the linear system identification test compares with the true model's;

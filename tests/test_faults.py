@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 import envs
-from embrl_jax import em, sample_trajectory
+from embrl_jax import em, metrics, sample_trajectory
 from embrl_jax.config import TRAIN_EM
+from embrl_jax.learners import regression
 from tests.compiling import optimized_jit
 from tests.configs import TINY
 
@@ -102,7 +103,7 @@ def _held_out_errors(config, batches, jit=jax.jit):
 
         state, infos = jax.lax.scan(_step, em.em_init(jax.random.key(2), CARTPOLE, config),
                                     jax.random.split(jax.random.key(3), LEARN_STEPS))
-        return em.one_step_error(state.dynamics, held_states, held.actions), infos
+        return metrics.one_step_error(state.dynamics, held_states, held.actions), infos
 
     return [learn(batch) for batch in batches]
 
@@ -223,7 +224,7 @@ def test_regression_step_drops_faulty_trajectories_and_missing_rows():
     config = dataclasses.replace(SMALL, m_steps=4)
     state = em.em_init(jax.random.key(1), CARTPOLE, config)
     rewards = jnp.zeros((B, T))
-    step = jax.jit(lambda s, x, a, r: em.regression_step(jax.random.key(3), s, x, a, r, config, True))
+    step = jax.jit(lambda s, x, a, r: regression.regression_step(jax.random.key(3), s, x, a, r, config, True))
     faulty = STATES.at[2, 4, 1].set(jnp.inf).at[0, 9].set(jnp.nan)
     got, info = step(state, faulty, CLEAN.actions, rewards)
     keep = np.array([True, True, False, True])
@@ -238,10 +239,10 @@ def test_guarded_steps_reject_a_non_finite_update():
     # first update is taken, every later one rejected; nothing non-finite is written.
     config = SMALL
     dynamics = em.em_init(jax.random.key(4), CARTPOLE, config).dynamics
-    optimizer = em._dynamics_optimizer(config)
+    optimizer = em.dynamics_optimizer(config)
     start = dynamics.chol_raw[0, 0]
     loss_fn = lambda d: jnp.sum(d.chol_raw**2) * jnp.where(d.chol_raw[0, 0] == start, 1.0, jnp.nan)
-    run = jax.jit(lambda d: em.guarded_adam_steps(loss_fn, optimizer, (d, optimizer.init(d)), 3))
+    run = jax.jit(lambda d: regression.guarded_adam_steps(loss_fn, optimizer, (d, optimizer.init(d)), 3))
     (params, _), accepted = run(dynamics)
     assert np.asarray(accepted).tolist() == [True, False, False]
     assert _all_finite(params) and not np.array_equal(params.chol_raw, dynamics.chol_raw)
@@ -249,7 +250,7 @@ def test_guarded_steps_reject_a_non_finite_update():
 
 def test_a_non_finite_candidate_is_counted():
     dynamics = em.em_init(jax.random.key(6), CARTPOLE, SMALL).dynamics
-    optimizer = em._dynamics_optimizer(SMALL)
+    optimizer = em.dynamics_optimizer(SMALL)
     start = dynamics.chol_raw[0, 0]
     loss_fn = lambda d: jnp.sum(d.chol_raw**2) + jnp.where(d.chol_raw[0, 0] == start, 0.0, jnp.nan)
     m0 = em.MStepState(dynamics, optimizer.init(dynamics), jnp.ones(()), jnp.asarray(True), jnp.zeros(()))

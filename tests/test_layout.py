@@ -1,12 +1,15 @@
 """The codebase's structural rules, measured on its source (no imports of the code under test).
 
-- No cross-package private imports: outside ``tests/``, no module imports a
-  private module or name (leading underscore) of another top-level package
-  (``embrl_jax``, ``envs``, ``experiments``, ``benchmarks``). What packages
-  share is public.
+- No private names across modules: outside ``tests/``, no module imports a
+  private module or name (leading underscore) of another module of
+  ``embrl_jax``, ``envs``, ``experiments`` or ``benchmarks``, or reads one
+  as an attribute of a module it imported (``em._project``). What two
+  modules share is public in one of them.
 - Library functions stay short and shallow: no function in ``embrl_jax/``
   has more than ``MAX_LINES`` lines of code (docstring, comments and blank
   lines not counted), and no function is nested more than two closures deep.
+- Modules stay short: a module of ``embrl_jax/`` over ``MAX_MODULE_LINES``
+  lines says why at its top (a ``Length:`` paragraph in its docstring).
 - No test module imports another (``test_*.py``, also inside code a test
   runs as a string): what several share lives in a helper module of
   ``tests/``, so that a test file can be moved, renamed or run alone.
@@ -20,40 +23,58 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 PACKAGES = ("embrl_jax", "envs", "experiments", "benchmarks")
 MAX_LINES = 70
+MAX_MODULE_LINES = 500
 MAX_DEPTH = 2  # a function inside a function inside a function is the deepest allowed
+_NAMEDTUPLE_API = ("_fields", "_replace", "_asdict", "_make", "_field_defaults")  # public, despite the underscore
 
 
 def _sources(package: str):
     return sorted((ROOT / package).rglob("*.py"))
 
 
+def _module_name(path: pathlib.Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
 def _private_imports(path: pathlib.Path) -> list[str]:
-    """``module:line imported`` for each private name this file imports from another top-level package."""
-    own = path.relative_to(ROOT).parts[0]
-    found = []
-    for node in ast.walk(ast.parse(path.read_text())):
+    """``file:line what`` for each private name of another of our modules that this file imports or reads."""
+    own, found, modules = _module_name(path), [], set()
+    where = lambda node, text: f"{path.relative_to(ROOT)}:{node.lineno} {text}"
+    private = lambda name: name.startswith("_") and not name.startswith("__") and name not in _NAMEDTUPLE_API
+
+    def hidden(dotted: str) -> bool:
+        """A private part of ``dotted`` that ``own`` may not see: a private module is its package's."""
+        parts = dotted.split(".")
+        return any(private(part) and not (own + ".").startswith(".".join(parts[:i]) + ".")
+                   for i, part in enumerate(parts) if i > 0)
+
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            parts = node.module.split(".")
-            names = [alias.name for alias in node.names]
-        elif isinstance(node, ast.Import):
-            parts, names = None, []
+            if node.module.split(".")[0] not in PACKAGES:
+                continue
             for alias in node.names:
-                if alias.name.split(".")[0] != own and any(p.startswith("_") for p in alias.name.split(".")):
-                    found.append(f"{path.relative_to(ROOT)}:{node.lineno} {alias.name}")
-            continue
-        else:
-            continue
-        if parts[0] == own or parts[0] not in PACKAGES:
-            continue
-        private = [p for p in parts if p.startswith("_")] + [n for n in names if n.startswith("_")]
-        if private:
-            found.append(f"{path.relative_to(ROOT)}:{node.lineno} from {node.module} import {', '.join(names)}")
+                if node.module != own and (hidden(node.module) or private(alias.name)):
+                    found.append(where(node, f"from {node.module} import {alias.name}"))
+                modules.add(alias.asname or alias.name)  # may be a module (from embrl_jax import em)
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.split(".")[0] not in PACKAGES:
+                    continue
+                if hidden(alias.name):
+                    found.append(where(node, f"import {alias.name}"))
+                modules.add(alias.asname or alias.name.split(".")[0])
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and private(node.attr) and isinstance(node.value, ast.Name):
+            if node.value.id in modules:
+                found.append(where(node, f"{node.value.id}.{node.attr}"))
     return found
 
 
-def test_no_cross_package_private_imports():
+def test_no_private_names_across_modules():
     found = [hit for package in PACKAGES for path in _sources(package) for hit in _private_imports(path)]
-    assert not found, "private names imported across packages:\n" + "\n".join(found)
+    assert not found, "private names used across modules:\n" + "\n".join(found)
 
 
 def _is_test_module(module: str) -> bool:
@@ -75,6 +96,14 @@ def _test_module_imports(source: str) -> list[tuple[int, str]]:
             except SyntaxError:
                 pass
     return found
+
+
+@pytest.mark.parametrize("path", _sources("embrl_jax"), ids=lambda p: str(p.relative_to(ROOT)))
+def test_long_modules_say_why(path):
+    source = path.read_text()
+    if len(source.splitlines()) > MAX_MODULE_LINES:
+        doc = ast.get_docstring(ast.parse(source)) or ""
+        assert "\nLength: " in "\n" + doc, f"{path.relative_to(ROOT)} has over {MAX_MODULE_LINES} lines and no Length: paragraph"
 
 
 def test_no_test_module_imports_another():

@@ -110,7 +110,7 @@ def test_learns_a_linear_system_far_better_than_a_constant(linear):
     observations, actions, params = linear
     config = em.EMConfig(em_iterations=1, m_steps=300, hidden=(16,), learning_rate=1e-2)
     fill = jnp.zeros(2)
-    opt = em._dynamics_optimizer(config)
+    opt = em.dynamics_optimizer(config)
     state = ror.RORState(params, opt.init(params), None, None, jnp.zeros((), jnp.int32))
     step = jax.jit(lambda s: ror.recurrent_regression_step(
         jax.random.key(0), s, observations, actions, jnp.zeros(actions.shape[:2]), config, fill, False

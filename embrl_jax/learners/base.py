@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from embrl_jax import em, models
+from embrl_jax import em, metrics, models
 from embrl_jax.filters import online
 from embrl_jax.mdp import ModelMDP, mdp_from_ssm
 from embrl_jax.ssm import GaussianSSM
@@ -141,7 +141,7 @@ def state_space_learner(
 
 def state_model_error(state: em.EMState, data: TaskTrajectory) -> jax.Array:
     """One-step squared error of the learned mean map on the true states of ``data`` ``(B, ...)``."""
-    return em.one_step_error(state.dynamics, data.states, data.actions)
+    return metrics.one_step_error(state.dynamics, data.states, data.actions)
 
 
 def no_model_error(state: ModelState, data: TaskTrajectory) -> jax.Array:

@@ -1,7 +1,7 @@
 """The regression baselines (paper §VII): TSR on true states and OR on observations.
 
 Both fit the same residual network and ``Q_phi`` with the same optimizer and
-number of gradient steps as EMBRL (``em.regression_step``), so a comparison
+number of gradient steps as EMBRL (``regression_step``, below), so a comparison
 isolates how the states the model learns from are obtained. TSR's policy runs
 through an online filter on its learned model; OR treats the observation as
 the state and its policy acts on the raw observation.
@@ -14,22 +14,148 @@ encoding ``env.encode_observation(o) -> (env.encoded_obs_dim,)``
 
 from __future__ import annotations
 
+import functools
 from types import SimpleNamespace
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import optax
 
-from embrl_jax import em
+from embrl_jax import em, linalg, models
 from embrl_jax.filters import online
 from embrl_jax.learners import base
 from embrl_jax.ssm import GaussianSSM
 from embrl_jax.task import TaskTrajectory, obs_shape
 
 
+def regression_loss(
+    dynamics: models.DynamicsParams, inputs: jax.Array, actions: jax.Array, keep: jax.Array | None = None
+) -> jax.Array:
+    """One-step MSE of the mean map plus the Gaussian NLL of ``Q_phi`` on the (stopped) residuals.
+
+    The MSE trains ``net`` exactly as the paper's TSR/OR baselines; the NLL
+    term fits ``Q_phi`` (needed for PPO in the learned MDP) without changing
+    the mean's gradient. Transitions with a non-finite entry (a missing
+    observation, or a residual that overflowed) are left out.
+
+    Args:
+      dynamics: parameters.
+      inputs: ``(B, T+1, X)`` true states (TSR) or observations (OR).
+      actions: ``(B, T, A)``.
+      keep: optional ``(B,)`` bool, the trajectories to fit (default all).
+
+    Returns:
+      ``()``.
+    """
+    f = models.transition_fn(dynamics)
+    rows = em.transition_rows(inputs, actions, keep)
+    pred = jax.vmap(jax.vmap(f))(rows.inputs, rows.actions)
+    resid = rows.targets - pred
+    valid = rows.valid & jnp.all(jnp.isfinite(resid), axis=-1)
+    resid = jnp.where(valid[..., None], resid, 0.0)
+    count = jnp.maximum(jnp.sum(valid), 1)
+    mse = jnp.sum(resid**2) / count / resid.shape[-1]
+    chol = models.noise_chol(dynamics)
+    z = linalg.solve_lower(chol, jax.lax.stop_gradient(resid).reshape(-1, resid.shape[-1]).T)
+    log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)))
+    # The log-det's weight is the fraction of present transitions, of the trajectories kept.
+    present = jnp.mean(valid) if keep is None else jnp.sum(valid) / jnp.maximum(jnp.sum(keep) * valid.shape[1], 1)
+    nll = 0.5 * (jnp.sum(z**2) / count + log_det * present)
+    return mse + nll / resid.shape[-1]
+
+
+def guarded_adam_steps(loss_fn: Callable, optimizer, init, num_steps: int, project: Callable = lambda p: p):
+    """``num_steps`` optimizer steps on ``loss_fn``, each taken only if its gradient and result are finite.
+
+    Args:
+      loss_fn: ``params -> ()``.
+      optimizer: an optax transformation.
+      init: ``(params, opt_state)``.
+      num_steps: static.
+      project: applied to each candidate (e.g. the noise floor).
+
+    Returns:
+      ``((params, opt_state), accepted (num_steps,) bool)``; a rejected step
+      leaves both as they were.
+    """
+
+    def _step(carry, _):
+        """One optimizer step, kept iff finite."""
+        params, opt_state = carry
+        grads = jax.grad(loss_fn)(params)
+        updates, new_opt_state = optimizer.update(grads, opt_state, params)
+        candidate = project(optax.apply_updates(params, updates))
+        ok = em.all_finite(grads) & em.all_finite(candidate)
+        return em.keep_finite(ok, (candidate, new_opt_state), carry), ok
+
+    return jax.lax.scan(_step, init, None, length=num_steps)
+
+
+def regression_step(
+    key: jax.Array,
+    state: em.EMState,
+    inputs: jax.Array,
+    actions: jax.Array,
+    rewards: jax.Array,
+    config: em.EMConfig,
+    learn_reward: bool,
+) -> tuple[em.EMState, em.EMInfo]:
+    """A TSR/OR model-learning step: ``em_iterations * m_steps`` Adam steps on ``regression_loss``.
+
+    The same number of gradient steps, optimizer and model class as an EMBRL
+    step, so the comparison isolates how states are obtained.
+
+    Args:
+      key: PRNG key.
+      state: model-learning state.
+      inputs: ``(B, T+1, X)``: true states (TSR) or observations (OR).
+      actions: ``(B, T, A)``.
+      rewards: ``(B, T)``.
+      config: settings.
+      learn_reward: fit the reward model on ``inputs`` too.
+
+    Returns:
+      ``(EMState, EMInfo)`` (ELBO fields are 0). Trajectories with an
+      infinite input or a non-finite action are left out (``num_dropped``),
+      rows with a NaN (missing) entry too; an update that would make a
+      parameter non-finite is not taken (``accept_rate`` < 1,
+      ``num_non_finite``).
+    """
+    keep = ~em.faulty_trajectories(inputs, actions)
+    loss_fn = lambda d: regression_loss(em.noise_floor(d, config), inputs, actions, keep)
+    num_steps = config.em_iterations * config.m_steps
+    (dynamics, opt_state), accepted = guarded_adam_steps(
+        loss_fn, em.dynamics_optimizer(config), (state.dynamics, state.opt_state), num_steps,
+        functools.partial(em.noise_floor, config=config),
+    )
+    dtype = jnp.result_type(dynamics.chol_raw)
+    reward, reward_opt_state, reward_loss = state.reward, state.reward_opt_state, jnp.zeros((), dtype)
+    if learn_reward:
+        reward, reward_opt_state, reward_loss = em.fit_reward(
+            key, state.reward, state.reward_opt_state, inputs, actions, rewards, config, keep
+        )
+    zero = jnp.zeros((), dtype)
+    undefined = jnp.full((), jnp.nan, dtype)  # regression has no posterior, so no ELBO
+    info = em.EMInfo(
+        elbo_before=undefined,
+        elbo_after=undefined,
+        accept_rate=jnp.mean(accepted.astype(dtype)),
+        smoothed_fraction=zero,
+        em_iterations_run=jnp.asarray(config.em_iterations, jnp.int32),
+        q_diag=jnp.diagonal(models.noise_cov(dynamics)),
+        m_loss=loss_fn(dynamics),
+        reward_loss=reward_loss,
+        num_gated=jnp.zeros((), jnp.int32),
+        num_dropped=jnp.sum(~keep, dtype=jnp.int32),
+        num_non_finite=jnp.sum(~accepted, dtype=jnp.int32),
+    )
+    return em.EMState(dynamics, opt_state, reward, reward_opt_state, state.step + 1, state.step_scale), info
+
+
 def _step(em_config: em.EMConfig, learn_reward: bool, inputs_of: Callable[[TaskTrajectory], jax.Array]):
     def step(key: jax.Array, state: em.EMState, batch: TaskTrajectory):
-        state, info = em.regression_step(
+        state, info = regression_step(
             key, state, inputs_of(batch), batch.actions, batch.rewards, em_config, learn_reward
         )
         return state, base.info_from_em(info)

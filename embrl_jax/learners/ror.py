@@ -6,7 +6,7 @@ predicts the next observation, ``o_{t+1} ~ N(o_t + head([h_t, o_t], a_t),
 diag(sigma^2))``. Model learning is OR's with the model swapped: the
 one-step MSE of the mean plus the Gaussian NLL of the learned diagonal noise
 ``sigma`` on the stopped residuals (``recurrent_regression_loss``, the
-counterpart of ``em.regression_loss``), with the dynamics optimizer, weight
+counterpart of ``regression.regression_loss``), with the dynamics optimizer, weight
 decay, noise floor and number of gradient steps (``em_iterations *
 m_steps`` per model step) of every other method, on the same batches, with
 backpropagation through whole episodes. Where the reward is not a known
@@ -45,7 +45,7 @@ summary estimates no state (``estimates_state=False``) and the ``elbo`` of
 its ``LearnInfo`` is 0 (there is no latent-state posterior; ``accept_rate``
 is the fraction of updates that stayed finite, none is gated on evidence).
 Trajectories with an infinite observation or a non-finite action are left
-out of a step (``num_dropped``), as ``em.regression_step`` does.
+out of a step (``num_dropped``), as ``regression.regression_step`` does.
 """
 
 from __future__ import annotations
@@ -104,7 +104,7 @@ def recurrent_regression_loss(
     With ``e_t = o_{t+1} - mean_t`` over the present next observations (count
     ``n``), ``O`` the observation size, ``sigma`` the noise standard deviations:
     ``sum ||e||^2 / (n O) + (sum ||sg(e) / sigma||^2 / n + 2 sum log sigma
-    * n / (B T)) / (2 O)``, the terms of ``em.regression_loss`` with a
+    * n / (B T)) / (2 O)``, the terms of ``regression.regression_loss`` with a
     diagonal noise; the MSE alone moves the network, the NLL alone the noise.
 
     Args:
@@ -146,8 +146,8 @@ def recurrent_regression_step(
 ) -> tuple[RORState, base.LearnInfo]:
     """A ROR model-learning step: ``em_iterations * m_steps`` optimizer steps on ``recurrent_regression_loss``.
 
-    The counterpart of ``em.regression_step``: the same optimizer
-    (``em._dynamics_optimizer``), noise floor and step count; then, with
+    The counterpart of ``regression.regression_step``: the same optimizer
+    (``em.dynamics_optimizer``), noise floor and step count; then, with
     ``learn_reward``, ``em.fit_reward`` on the updated model's MDP states.
 
     Args:
@@ -169,10 +169,10 @@ def recurrent_regression_step(
     mask = keep.reshape(keep.shape + (1,) * (observations.ndim - 1))
     observations = jnp.where(mask, observations, jnp.nan)
     actions = jnp.where(keep[:, None, None], actions, jnp.zeros_like(actions))
-    loss_fn = lambda p: recurrent_regression_loss(em._project(p, config), observations, actions, fill)
-    (params, opt_state), accepted = em.guarded_adam_steps(
-        loss_fn, em._dynamics_optimizer(config), (state.model, state.opt_state), config.em_iterations * config.m_steps,
-        lambda p: em._project(p, config),
+    loss_fn = lambda p: recurrent_regression_loss(em.noise_floor(p, config), observations, actions, fill)
+    (params, opt_state), accepted = regression.guarded_adam_steps(
+        loss_fn, em.dynamics_optimizer(config), (state.model, state.opt_state), config.em_iterations * config.m_steps,
+        lambda p: em.noise_floor(p, config),
     )
     reward, reward_opt_state = state.reward, state.reward_opt_state
     if learn_reward:
@@ -320,7 +320,7 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
             em.model_angle_dims(env, em_config, regression.observation_angle_dims(env)),
         )
         reward = models.init_reward(key_reward, policy_dim, env.action_dim, em_config.hidden)
-        opt = em._dynamics_optimizer(_optimizer_config(em_config))
+        opt = em.dynamics_optimizer(_optimizer_config(em_config))
         rew_opt = optax.adam(em_config.reward_learning_rate)
         return RORState(params, opt.init(params), reward, rew_opt.init(reward), jnp.zeros((), jnp.int32))
 
