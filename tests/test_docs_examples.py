@@ -28,7 +28,9 @@ EXECUTION_BOUND = ("README.md",)
 # The examples and the site build take minutes on 2 CPU cores (compiling, training, Sphinx): the full
 # suite runs them, the fast tier (-m "not slow") does not.
 @pytest.mark.slow
-@pytest.mark.parametrize("page", sorted(EXAMPLES))
+# The training guide first: its two-seed loop is the program tests/test_train.py's vmapped test
+# compiles, which then loads from the session's compilation cache (21 s against 7 s when measured).
+@pytest.mark.parametrize("page", sorted(EXAMPLES, key=lambda page: (page != "docs/guides/training.md", page)))
 def test_examples_run(page):
     blocks = [(b.path, b.line, b.code) for b in EXAMPLES[page]]
     # The session's compilation cache (tests/conftest.py): a program an earlier test or page compiled loads.
