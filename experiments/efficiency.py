@@ -21,7 +21,7 @@ scale, Adam, full batch) twice, from the same start:
 
 It prints the held-out one-step error of each fit against the noise-free
 transition (the metric of ``experiments.model_error`` and
-``tests/test_em_tasks.py``) and the ratio ML / TSR.
+``tests/em/test_em_tasks.py``) and the ratio ML / TSR.
 
 A neural network is not this two-parameter model: its error also has
 approximation and optimization parts, which the noise does not scale. The
@@ -39,7 +39,7 @@ What we measured (2 CPU cores):
 So on diff_drive "within 2x of TSR's error against the noise-free
 transition" is more than maximum likelihood with the true model class
 achieves. Against the true next states (noise included) EK-EMBRL's model is
-within 1.4x of TSR's (tests/test_em_tasks.py).
+within 1.4x of TSR's (tests/em/test_em_tasks.py).
 """
 
 from __future__ import annotations

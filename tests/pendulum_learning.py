@@ -1,6 +1,6 @@
 """The learning tests' shared budget on pendulum (R = I) and how they read a learning curve.
 
-``tests/test_learning.py`` (P-EMBRL balances) and ``tests/test_learning_or.py``
+``tests/learners/test_learning.py`` (P-EMBRL balances) and ``tests/learners/test_learning_or.py``
 (OR does not) train on this budget, seed and task in separate files, so that
 the two runs take separate pytest-xdist workers; the first's docstring says
 how the budget and the bars were chosen.

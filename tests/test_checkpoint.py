@@ -1,6 +1,6 @@
 """Orbax checkpoints: exact continuation, pruning, and clear errors for missing or mismatched ones.
 
-Corrupt checkpoints are exercised through the command (tests/test_cli.py), in a subprocess:
+Corrupt checkpoints are exercised through the command (tests/cli/test_cli.py), in a subprocess:
 orbax leaves reads in flight when it fails on one.
 """
 

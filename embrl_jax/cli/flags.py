@@ -149,7 +149,7 @@ def _field_docs(cls) -> dict[str, str]:
 
     The configs document every field there, one entry per field or per list
     of fields (``name: text`` or ``a, b: text``, continued on deeper-indented
-    lines); ``tests/test_cli.py`` checks that every flag finds its entry.
+    lines); ``tests/cli/test_cli.py`` checks that every flag finds its entry.
     """
     doc = inspect.getdoc(cls) or ""
     docs: dict[str, str] = {}

@@ -17,7 +17,7 @@ import pytest
 
 from embrl_jax.cli.command import CACHE_VARIABLE, enable_compilation_cache
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 @pytest.fixture

@@ -29,7 +29,7 @@ from tests.compiling import QUICK_XLA_FLAGS
 from tests.configs import TINY, tiny_argv
 from tests.snapshots import snapshot
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 STEPS = 12  # enough outer steps (one ~0.1 s checkpoint each) to kill a run in the middle
 
 

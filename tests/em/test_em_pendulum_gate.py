@@ -2,7 +2,7 @@
 
 The test runs a small case. The measurement quoted in ``experiments/README.md`` (entropy_estimator)
 (32 trajectories of 100 steps, the true model and drifted ones) is this module's
-main: ``python -m tests.test_em_pendulum_gate``.
+main: ``python -m tests.em.test_em_pendulum_gate``.
 """
 
 import sys

@@ -1,6 +1,6 @@
 """Algorithm 1 with OR on pendulum (R = I): regression on raw observations does not learn to balance.
 
-The other half of P-EMBRL's comparison with OR (``tests/test_learning.py``):
+The other half of P-EMBRL's comparison with OR (``tests/learners/test_learning.py``):
 P-EMBRL must end above ``NO_BALANCE + MARGIN`` and OR below ``NO_BALANCE`` on
 the same budget, seed and task, so P-EMBRL beats OR by more than ``MARGIN``.
 The two runs are separate files so that they train on separate workers.
