@@ -17,24 +17,42 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import NamedTuple
 
 from embrl_jax import checks
 from embrl_jax.dreamer.config import DreamerConfig
 
-METHODS = (
-    "p-embrl",
-    "ek-embrl",
-    "ek-embrl-1",
-    "ek-embrl-2",
-    "po-1",
-    "po-2",
-    "tsr",
-    "or",
-    "ror",
-    "true-model",
-    "dreamerv3",
-)
-"""Every method a ``TrainConfig`` can name; ``embrl_jax.learners`` maps each to its implementation."""
+class MethodFacts(NamedTuple):
+    """What the library needs to know of a method besides its code (``METHOD_FACTS``)."""
+
+    kind: str  # its family, which embrl_jax.learners maps to a constructor: "embrl", "po", "tsr", "or",
+    # "ror", "true-model" or "dreamerv3"
+    estimator: str = "pf"  # the E-step's estimator (EMConfig.estimator) of TrainConfig.em_config
+    prior: int | None = None  # the task's prior model the method uses, env.prior_ssm(prior)
+    execution: str = "pf"  # the online filter its policy acts through by default ("pf" or "ekf")
+
+
+METHOD_FACTS: dict[str, MethodFacts] = {
+    "p-embrl": MethodFacts("embrl"),
+    "ek-embrl": MethodFacts("embrl", estimator="ekf", execution="ekf"),
+    "ek-embrl-1": MethodFacts("embrl", estimator="ekf", prior=1, execution="ekf"),
+    "ek-embrl-2": MethodFacts("embrl", estimator="ekf", prior=2, execution="ekf"),
+    "po-1": MethodFacts("po", prior=1, execution="ekf"),
+    "po-2": MethodFacts("po", prior=2, execution="ekf"),
+    "tsr": MethodFacts("tsr"),
+    "or": MethodFacts("or"),
+    "ror": MethodFacts("ror"),
+    "true-model": MethodFacts("true-model"),
+    "dreamerv3": MethodFacts("dreamerv3"),
+}
+"""Every method a ``TrainConfig`` can name -> its facts; the one place they are stated.
+
+``embrl_jax.learners`` builds each method's implementation from its
+``kind``; ``TrainConfig.em_config`` reads its ``estimator`` and ``prior``.
+"""
+
+METHODS = tuple(METHOD_FACTS)
+"""Every method a ``TrainConfig`` can name (the keys of ``METHOD_FACTS``)."""
 
 ESTIMATORS = ("pf", "ekf")
 PARTICLE_SMOOTHERS = ("backward", "ancestors")
@@ -43,8 +61,8 @@ ENTROPY_ESTIMATORS = ("markov", "markov-plugin", "marginal")  # embrl_jax.elbo.p
 RESAMPLING = ("systematic", "stratified", "multinomial")
 EXECUTION_FILTERS = ("default", "pf", "ekf")
 POLICY_UPDATES = ("outer_step", "model_step")
-EKF_METHODS = ("ek-embrl", "ek-embrl-1", "ek-embrl-2")
-PRIOR_METHODS = ("ek-embrl-1", "ek-embrl-2")
+PRIOR_METHODS = tuple(name for name, f in METHOD_FACTS.items() if f.kind == "embrl" and f.prior is not None)
+"""The EMBRL methods whose first E-steps use a prior model (§V-F)."""
 PRIOR_STEPS = 25
 """Model-learning steps whose first E-step per batch uses the prior model in ``ek-embrl-k`` when
 ``EMConfig.prior_steps`` is 0. Our choice: half of the default run's 50 model-learning steps, enough
@@ -439,9 +457,9 @@ class TrainConfig:
     @property
     def em_config(self) -> EMConfig:
         """The model-learning settings the method implies: its estimator, and its prior steps."""
-        estimator = "ekf" if self.method in EKF_METHODS else "pf"
+        estimator = METHOD_FACTS[self.method].estimator
         prior_steps = self.em.prior_steps or (PRIOR_STEPS if self.method in PRIOR_METHODS else 0)
         return dataclasses.replace(self.em, estimator=estimator, prior_steps=prior_steps)
 
 
-__all__ = ["METHODS", "PRIOR_STEPS", "TRAIN_EM", "TRAIN_PPO", "EMConfig", "PPOConfig", "TrainConfig"]
+__all__ = ["METHODS", "METHOD_FACTS", "PRIOR_STEPS", "MethodFacts", "TRAIN_EM", "TRAIN_PPO", "EMConfig", "PPOConfig", "TrainConfig"]

@@ -2,8 +2,10 @@
 
 ``LEARNERS[name](env, config)`` builds the learner of a ``TrainConfig``'s
 method for a task; ``embrl_jax.train`` looks its method up here once, and no
-other module branches on a method or estimator name. Adding a method is one
-module with a constructor plus one entry here (see ``docs/design.md``).
+other module branches on a method name. The table is built from
+``embrl_jax.config.METHOD_FACTS``, where each method's facts are stated once:
+a method is one entry there, and a new kind of method one module with a
+constructor plus one entry in ``_LEARNER_KINDS`` (see ``docs/design.md``).
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable
 
-from embrl_jax.config import METHODS
+from embrl_jax.config import METHOD_FACTS, METHODS, MethodFacts
 from embrl_jax.filters import online
 from embrl_jax.learners import embrl, fixed_model, regression, ror
 from embrl_jax.learners.base import LearnInfo, ModelLearner
@@ -54,17 +56,17 @@ def _prior(env, config, index: int):
     return env.prior_ssm(index)
 
 
-def _embrl(default: str, prior: int | None = None) -> Callable:
+def _embrl(facts: MethodFacts) -> Callable:
     def build(env, config) -> ModelLearner:
-        prior_ssm = None if prior is None else _prior(env, config, prior)
-        return embrl.learner(env, config.em_config, _execution(env, config, default), prior_ssm=prior_ssm)
+        prior_ssm = None if facts.prior is None else _prior(env, config, facts.prior)
+        return embrl.learner(env, config.em_config, _execution(env, config, facts.execution), prior_ssm=prior_ssm)
 
     return build
 
 
-def _po(index: int) -> Callable:
+def _po(facts: MethodFacts) -> Callable:
     def build(env, config) -> ModelLearner:
-        return fixed_model.learner(env, _prior(env, config, index), _execution(env, config, "ekf"))
+        return fixed_model.learner(env, _prior(env, config, facts.prior), _execution(env, config, facts.execution))
 
     return build
 
@@ -77,17 +79,20 @@ def _observation_method(build: Callable) -> Callable:
     return checked
 
 
+_LEARNER_KINDS: dict[str, Callable[[MethodFacts], Callable]] = {
+    "embrl": _embrl,
+    "po": _po,
+    "tsr": lambda facts: lambda env, config: regression.tsr(env, config.em_config, _execution(env, config, facts.execution)),
+    "or": lambda facts: _observation_method(regression.observation_regression),
+    "ror": lambda facts: _observation_method(ror.learner),
+    "true-model": lambda facts: lambda env, config: fixed_model.learner(
+        env, env.true_ssm(), _execution(env, config, facts.execution)
+    ),
+}
+"""``MethodFacts.kind`` -> ``facts -> (env, config) -> ModelLearner``."""
+
 LEARNERS: dict[str, Callable] = {
-    "p-embrl": _embrl("pf"),
-    "ek-embrl": _embrl("ekf"),
-    "ek-embrl-1": _embrl("ekf", prior=1),
-    "ek-embrl-2": _embrl("ekf", prior=2),
-    "po-1": _po(1),
-    "po-2": _po(2),
-    "tsr": lambda env, config: regression.tsr(env, config.em_config, _execution(env, config, "pf")),
-    "or": _observation_method(regression.observation_regression),
-    "ror": _observation_method(ror.learner),
-    "true-model": lambda env, config: fixed_model.learner(env, env.true_ssm(), _execution(env, config, "pf")),
+    name: _LEARNER_KINDS[facts.kind](facts) for name, facts in METHOD_FACTS.items() if facts.kind in _LEARNER_KINDS
 }
 """Method name -> ``(env, config: TrainConfig) -> ModelLearner``."""
 
@@ -105,7 +110,7 @@ def _dreamer(env, config):
     return make_dreamer_trainer(env, dataclasses.replace(config.dreamer, **shared))
 
 
-TRAINERS: dict[str, Callable] = {"dreamerv3": _dreamer}
+TRAINERS: dict[str, Callable] = {name: _dreamer for name, facts in METHOD_FACTS.items() if facts.kind == "dreamerv3"}
 """Methods that bring their own loop: name -> ``(env, config) -> a Trainer-like (init, chunk, train, evaluate)``.
 
 DreamerV3 trains its policy by imagination in its own world model, not by
@@ -114,8 +119,8 @@ the real-data budget (outer steps, episodes per outer step, evaluation
 episodes) and the metrics with the table's methods.
 """
 
-if set(LEARNERS) | set(TRAINERS) != set(METHODS) or set(LEARNERS) & set(TRAINERS):
-    raise ImportError(f"the method table {tuple(LEARNERS) + tuple(TRAINERS)} does not match config.METHODS {METHODS}")
+if set(LEARNERS) | set(TRAINERS) != set(METHODS):  # a kind in METHOD_FACTS that no table here builds
+    raise ImportError(f"no implementation of the methods {sorted(set(METHODS) - set(LEARNERS) - set(TRAINERS))}")
 
 
 def make_learner(env, config) -> ModelLearner:
