@@ -258,6 +258,40 @@ def pf_runs():
     return {name: _pf_runs(keys, jnp.asarray(obs, jnp.float32)) for name, obs in data.items()}
 
 
+@functools.partial(jax.jit, static_argnames="threshold")
+def _pf_on_linear(key, model: reference.LinearModel, observations, actions, threshold):
+    return bootstrap_particle_filter(key, reference.to_ssm(model), observations, actions, 256,
+                                     ess_threshold=0.1, outlier_threshold=threshold)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_particle_gate_decision_matches_numpy_mahalanobis_distance(x64, seed):
+    # The particle gate (embrl_jax/filters/particle/filter.py) against NumPy on the filter's own
+    # particles: at step t the predictive moments are the mixture's over g(s_t^i) with the weights
+    # before the update (uniform at t = 0 and after a resampling, else w_{t-1}), S adds R, and the
+    # reading is gated iff d^2 > threshold over its observed entries. The threshold of the Kalman
+    # test above gates clean steps too; resampling only below ESS = N/10 leaves uneven weights
+    # before most updates (with uniform ones the weights would not be tested).
+    model, observations, actions = _linear_problem(seed)
+    result = _pf_on_linear(jax.random.key(seed), model, jnp.asarray(observations), jnp.asarray(actions), 2.0)
+    particles, log_w = np.asarray(result.particles), np.asarray(result.log_weights)
+    resampled = np.asarray(result.resampled)
+    expected = []
+    for t in range(T_LIN + 1):
+        n = particles.shape[1]
+        v = np.full(n, 1.0 / n) if t == 0 or resampled[t - 1] else np.exp(log_w[t - 1])
+        g = particles[t] @ model.C.T + model.d
+        mean = v @ g
+        observed = ~np.isnan(observations[t])
+        centered = (g - mean)[:, observed]
+        cov = (v[:, None] * centered).T @ centered + model.R[np.ix_(observed, observed)]
+        innovation = observations[t][observed] - mean[observed]
+        expected.append(innovation @ np.linalg.solve(cov, innovation) > 2.0)
+    expected = np.array(expected)
+    assert 2 <= expected.sum() <= T_LIN - 2 and not resampled.all()  # not vacuous
+    np.testing.assert_array_equal(np.asarray(result.gated), expected)
+
+
 @pytest.mark.parametrize("gate", [False, True])
 def test_particle_filter_under_outlier_stays_finite_and_normalized(pf_runs, gate):
     result, means, paths = pf_runs["glitched"][int(gate)]
