@@ -65,6 +65,22 @@ def test_every_method_runs_and_does_its_part(method):
     assert 0.0 <= float(metrics.accept_rate[0]) <= 1.0
 
 
+@pytest.mark.parametrize("method, learns_from", [("or", "observations"), ("tsr", "states")])
+def test_regression_learns_from_what_its_name_says(method, learns_from):
+    # OR regresses on the observations and never reads the true states; TSR the reverse. One learner
+    # step on a batch, then on the same batch with the other field replaced by noise: bit for bit the
+    # same model; with its own field replaced, another model.
+    env = envs.make("pendulum", horizon=5)
+    learner = make_learner(env, dataclasses.replace(TINY, method=method))
+    batch = dataset(env, 2, 0)
+    other = "states" if learns_from == "observations" else "observations"
+    noise = lambda x: x + jax.random.normal(jax.random.key(9), x.shape, x.dtype)
+    step = jax.jit(lambda b: learner.step(jax.random.key(1), learner.init(jax.random.key(0)), b)[0])
+    base = step(batch)
+    assert not _changed(base, step(batch._replace(**{other: noise(getattr(batch, other))})))
+    assert _changed(base, step(batch._replace(**{learns_from: noise(getattr(batch, learns_from))})))
+
+
 @pytest.fixture(scope="module")
 def cartpole():
     env = envs.make("occluded_cartpole", horizon=10)
