@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import chex
 import jax
 import pytest
 import jax.numpy as jnp
@@ -16,7 +17,8 @@ ENV = linear_env(LINEAR)
 _, BATCH = linear_data(11, 8, 20)
 HORIZON = BATCH.actions.shape[1]
 
-pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m 'not slow') does not
+# The M-step runs below compile E-steps and loops of updates (20-45 s each on 2 cores): the full suite
+# runs them (slow); the fast tier keeps the two single-update tests.
 
 
 def _loss_fn(posterior):
@@ -48,6 +50,7 @@ _F_CONFIG = em.EMConfig(
 )  # fmt: skip
 
 
+@pytest.mark.slow
 def test_first_m_step_after_an_e_step_is_gated_on_f():
     prior = reference.to_ssm(LINEAR, jnp.float32)
     one_iteration = dataclasses.replace(_F_CONFIG, em_iterations=1)
@@ -103,6 +106,7 @@ def _m_loop(key):
     return info, m.step_scale, q(m.dynamics) - q(dynamics)
 
 
+@pytest.mark.slow
 def test_accepted_m_steps_never_lower_q_and_a_rejection_stops_and_halves():
     infos, scales, gains = jax.tree.map(np.asarray, jax.vmap(_m_loop)(jax.random.split(jax.random.key(3), 6)))
     eps = _BIG_STEP.gate_tolerance
@@ -123,6 +127,7 @@ def test_accepted_m_steps_never_lower_q_and_a_rejection_stops_and_halves():
     assert rejected_any, "the step size must be large enough for the gate to reject"
 
 
+@pytest.mark.slow
 def test_update_is_scaled_by_step_scale_which_grows_back():
     dynamics = em.em_init(jax.random.key(4), ENV, _BIG_STEP).dynamics
     optimizer = em.dynamics_optimizer(_BIG_STEP)
@@ -155,6 +160,7 @@ def _runs_at_step(step, keys, batches):
     return jax.vmap(run)(keys, batches)
 
 
+@pytest.mark.slow
 def test_gate_steps_turns_gating_off_after_k_steps():
     keys = jax.random.split(jax.random.key(5), 6)
     batches = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[linear_data(int(i), 8, 20)[1] for i in range(6)])
@@ -178,6 +184,26 @@ def test_a_non_finite_candidate_is_rejected_even_ungated():
     np.testing.assert_array_equal(new.dynamics.chol_raw, dynamics.chol_raw)
 
 
+def test_gate_rejects_an_update_that_lowers_q_and_takes_it_when_off():
+    # One Adam step (size 0.3) overshoots the minimum of a steep quadratic in one network weight
+    # 1e-3 away: the loss (-Q per step) rises from 1e-3 to about 1e2, so the gain is far below -eps.
+    # Gated, the update is rejected (parameters kept, the step halved); ungated, it is taken.
+    dynamics = em.em_init(jax.random.key(7), ENV, _BIG_STEP).dynamics
+    optimizer = em.dynamics_optimizer(_BIG_STEP)
+    weight = lambda d: jax.tree.leaves(d.net)[0].ravel()[0]
+    start = weight(dynamics)
+    loss_fn = lambda d: 1e3 * (weight(d) - start - 1e-3) ** 2
+    m0 = em.MStepState(dynamics, optimizer.init(dynamics), jnp.ones(()), jnp.asarray(True), jnp.zeros(()))
+    update = jax.jit(lambda m, gate: em.gated_update(m, loss_fn, optimizer, _BIG_STEP, gate, HORIZON))
+    gated, info = update(m0, jnp.asarray(True))
+    assert float(info.improvement) < -_BIG_STEP.gate_tolerance and not bool(info.accepted) and not bool(gated.running)
+    chex.assert_trees_all_equal(gated.dynamics, dynamics)
+    assert float(gated.step_scale) == 0.5
+    taken, info = update(m0, jnp.asarray(False))
+    assert bool(info.accepted) and abs(float(weight(taken.dynamics)) - float(start)) > 0.1
+
+
+@pytest.mark.slow
 def test_stochastic_m_steps_gate_on_the_same_draw():
     # A stochastic loss whose draw adds an offset of up to 100 nats: were phi and phi'
     # compared on different draws, the gains would be off by tens of nats and the
