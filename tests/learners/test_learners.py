@@ -11,6 +11,7 @@ import pytest
 import envs
 from embrl_jax import em, linalg
 from embrl_jax.filters.kalman import ekf_init, ekf_step
+from embrl_jax.config import METHOD_FACTS
 from embrl_jax.learners import LEARNERS, METHODS, TRAINERS, make_learner
 from embrl_jax.train import TrainConfig, make_trainer
 from tests.em_learning import dataset
@@ -62,7 +63,11 @@ def test_every_method_runs_and_does_its_part(method):
     assert _changed(start.model, state.model) == (method not in FIXED)
     # Estimation error exists exactly where the filter summarizes a state.
     assert bool(np.isfinite(metrics.estimation_error[0])) == learner.estimates_state
-    assert 0.0 <= float(metrics.accept_rate[0]) <= 1.0
+    rate = float(metrics.accept_rate[0])
+    if METHOD_FACTS[method].kind == "embrl":  # accepted / attempted of TINY's at most 2 gated M-steps (one model step)
+        assert rate in (0.0, 0.5, 1.0), rate
+    else:  # nothing gated: a regression's finite updates are all taken, a fixed model counts as accepted
+        assert rate == 1.0, rate
 
 
 @pytest.mark.parametrize("method, learns_from", [("or", "observations"), ("tsr", "states")])
