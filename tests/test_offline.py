@@ -191,9 +191,15 @@ def test_ablation_script_reports_the_smoothed_fraction(tmp_path):
     out = str(tmp_path / "ablation")
     ablation.main(SHRUNK + ["--arms", "gated", "--out", out])
     runs, summary = _check_outputs(out, table3.RUN_COLUMNS, ["gated"], 2)
-    assert 0.0 <= float(summary[0]["smoothed_fraction"]) <= 1.0
     steps = _rows(os.path.join(out, "steps.csv"))
-    assert len(steps) == 2 * 2 and all(0.0 <= float(r["smoothed_fraction"]) <= 1.0 for r in steps)
+    assert len(steps) == 2 * 2
+    # A step's fraction is of the batch's trajectories (averaged over its EM iterations); the arm
+    # gates at every step, so a run's fraction is the mean of its two steps', the summary's their mean.
+    fractions = {(int(r["run"]), int(r["step"])): float(r["smoothed_fraction"]) for r in steps}
+    assert all(0.0 <= f <= 1.0 for f in fractions.values())
+    per_run = [np.mean([fractions[(run, step)] for step in range(2)]) for run in range(2)]
+    np.testing.assert_allclose([float(r["smoothed_fraction"]) for r in runs], per_run, rtol=1e-6)
+    np.testing.assert_allclose(float(summary[0]["smoothed_fraction"]), np.mean(per_run), rtol=1e-6)
     table = _text(os.path.join(out, "fraction.md"))
     assert "| model-learning step | gated |" in table and "| 2 |" in table
 
