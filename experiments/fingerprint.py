@@ -83,14 +83,25 @@ def main(argv=None) -> int:
         return 0
     with open(args.check) as f:
         reference = json.load(f)
-    differ = [name for name, runs in record["runs"].items() if reference["runs"].get(name) != runs]
-    for name in differ:
-        fields = [k for k, v in record["runs"][name].items() if reference["runs"].get(name, {}).get(k) != v]
-        print(f"{name}: differs in {', '.join(fields)}")
+    differences = compare(record, reference)
+    for line in differences:
+        print(line)
     if record["machine"] != reference["machine"]:
         print(f"note: recorded on {reference['machine']}, this is {record['machine']}")
-    print("identical" if not differ else f"{len(differ)} of {len(record['runs'])} runs differ")
-    return 1 if differ else 0
+    print("identical" if not differences else f"{len(differences)} of {len(record['runs'])} runs differ")
+    return 1 if differences else 0
+
+
+def compare(record: dict, reference: dict) -> list[str]:
+    """``"task/method: differs in field, ..."`` for each run of ``record`` not exactly as in ``reference``."""
+    out = []
+    for name, runs in record["runs"].items():
+        if name not in reference["runs"]:
+            out.append(f"{name}: not in the reference")
+        elif reference["runs"][name] != runs:
+            fields = [k for k, v in runs.items() if reference["runs"][name].get(k) != v]
+            out.append(f"{name}: differs in {', '.join(fields)}")
+    return out
 
 
 if __name__ == "__main__":

@@ -197,3 +197,4 @@ def test_five_panels_share_one_legend(tmp_path):
     assert "ek-embrl" not in reproduce.PANELS["fig1d"].methods
     shown = {m for name in reproduce.FIGURES["fig1"] for m in reproduce.PANELS[name].methods}
     assert shown == set(reproduce.COLORS) - {"ek-embrl-1", "ek-embrl-2", "po-1", "po-2"}
+
