@@ -158,7 +158,7 @@ def test_gate_keeps_p_embrl_learning_through_glitches():
     # jax 0.10.2) the ungated clean model is 0.2530 and the gated one
     # 0.2213 (-12.5%): the gate helps this untrained model on clean data too, so
     # the bound is one-sided, no worse by more than 10%. The particle gate,
-    # which trusts the cloud's spread (``embrl_jax/filters/particle.py``), gates
+    # which trusts the cloud's spread (``embrl_jax/filters/particle/filter.py``), gates
     # most clean readings of the untrained model: 569 of the 808 in the first
     # step's last E-step, 160 in the fifth (the EKF's gate: 31, then 2). The
     # learned model is no worse for it on this batch, which is what is asserted.

@@ -8,6 +8,7 @@ import optax
 import pytest
 
 from embrl_jax import em, metrics, models
+from embrl_jax.elbo import gaussian_entropy
 from embrl_jax.filters.kalman import extended_kalman_filter, extended_kalman_smoother
 from tests import reference
 from tests.compiling import optimized_jit
@@ -182,7 +183,7 @@ def test_gating_off_is_plain_em(inflation, step):
     def elbo(p, post):
         ssm = models.dynamics_ssm(p, env)
         q = jax.vmap(lambda m, o, a: em.expected_log_joint(ssm, m, o, a))(post, batch.observations, batch.actions)
-        return jnp.mean(q + jax.vmap(em.gaussian_entropy)(post))
+        return jnp.mean(q + jax.vmap(gaussian_entropy)(post))
 
     @jax.jit
     def adam_step(p, opt_state, post):

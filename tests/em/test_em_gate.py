@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from embrl_jax import em, models
+from embrl_jax.elbo import gaussian_entropy
 from embrl_jax.filters.kalman import extended_kalman_smoother
 from tests import reference
 from tests.linear_task import LINEAR, linear_data, linear_env
@@ -64,7 +65,7 @@ def test_first_m_step_after_an_e_step_is_gated_on_f():
     def gates(state_1, f_previous):
         """Iteration 1 by hand: its E-step, F before and after it, and both gates on its first M-step."""
         posterior = _posterior(state_1.dynamics, _F_CONFIG)
-        entropy = jnp.mean(jax.vmap(em.gaussian_entropy)(posterior))
+        entropy = jnp.mean(jax.vmap(gaussian_entropy)(posterior))
         loss_fn = _loss_fn(posterior)
         f_new = -loss_fn(state_1.dynamics) * (HORIZON + 1) + entropy  # F(q1, phi1)
         m0 = em.MStepState(state_1.dynamics, state_1.opt_state, state_1.step_scale, jnp.asarray(True), jnp.zeros(()))

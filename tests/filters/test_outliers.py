@@ -380,7 +380,7 @@ def test_online_ekf_reproduces_offline_gated_filter():
 
 def test_online_particle_reproduces_offline_gated_filter():
     key = jax.random.key(6)
-    key_init, key_steps = jax.random.split(key)  # the offline filter's key schedule (particle.py)
+    key_init, key_steps = jax.random.split(key)  # the offline filter's key schedule (particle/filter.py)
     keys = jnp.concatenate([key_init[None], jax.random.split(key_steps, T_PF)])
     flt = online.particle(PF_SSM, N_PARTICLES, outlier_threshold=GATE)
     observations = jnp.asarray(PF_GLITCHED, jnp.float32)
