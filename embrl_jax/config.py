@@ -99,6 +99,15 @@ def _widths(where: str, value) -> None:
         raise ValueError(f"{where} must be a non-empty tuple of positive ints, got {value!r}")
 
 
+def _factors(where: str, value) -> None:
+    """A non-empty tuple of positive, finite factors that holds 1.0 (the current value is a candidate)."""
+    ok = isinstance(value, tuple) and value and all(_number(x) is not None and 0 < x < math.inf for x in value)
+    if not ok:
+        raise ValueError(f"{where} must be a non-empty tuple of positive, finite numbers, got {value!r}")
+    if 1.0 not in value:
+        raise ValueError(f"{where} must hold 1.0 (keeping the current value), got {value!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class EMConfig:
     """Model-learning settings (``embrl_jax.em``).
@@ -127,6 +136,8 @@ class EMConfig:
       noise_offset_decay: d_k = d_0 decay^k after k model-learning steps; 0.9 makes it negligible after ~40 steps.
       noise_scale: the scale s_0 of scale inflation, s_k = 1 + (s_0 - 1) decay^k; 4, the paper's order of magnitude.
       noise_scale_decay: the scale's decay per model-learning step; 0.98.
+      noise_search: factors c tried on Q_phi at the start of each model-learning step; the one whose learned model
+        gives the batch the highest filter log-likelihood is kept (an ECME step); must hold 1.0. None: off (paper).
       gate_updates: evidence-gated optimization (§V-B); off is plain EM.
       gate_tolerance: the gate's eps in nats per trajectory; 0, the strict gate of the paper.
       gate_steps: gate only during the first K model-learning steps; None gates always.
@@ -171,6 +182,7 @@ class EMConfig:
     noise_offset_decay: float = 0.9
     noise_scale: float = 4.0
     noise_scale_decay: float = 0.98
+    noise_search: tuple[float, ...] | None = None
     gate_updates: bool = True
     gate_tolerance: float = 0.0
     gate_steps: int | None = None
@@ -213,6 +225,8 @@ class EMConfig:
             raise ValueError(f"EMConfig.noise_scale must be >= 1 and finite, got {self.noise_scale!r}")
         _widths("EMConfig.hidden", self.hidden)
         checks.optional_positive_number("EMConfig.outlier_threshold", self.outlier_threshold)
+        if self.noise_search is not None:
+            _factors("EMConfig.noise_search", self.noise_search)
 
     @property
     def subsamples(self) -> bool:

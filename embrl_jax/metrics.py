@@ -41,6 +41,8 @@ class Metrics(NamedTuple):
     eval_abs_action: jax.Array = np.float32(np.nan)  # mean |action| of the evaluation episodes (clipped actions)
     # fraction of the evaluation episodes' action entries at a bound of the action box (saturated policy)
     eval_saturation: jax.Array = np.float32(np.nan)
+    # mean diagonal of the learned transition noise Q_phi after the outer step (NaN where there is none)
+    noise_variance: jax.Array = np.float32(np.nan)
 
 
 def one_step_error(

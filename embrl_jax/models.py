@@ -189,6 +189,14 @@ def noise_cov(params: DynamicsParams) -> jax.Array:
     return chol @ chol.T
 
 
+def scale_noise(params: DynamicsParams, scale: jax.Array) -> DynamicsParams:
+    """``params`` with ``Q_phi`` multiplied by ``scale`` (``()``, positive): ``L`` by its square root."""
+    raw = params.chol_raw
+    half_log = 0.5 * jnp.log(jnp.asarray(scale, raw.dtype))
+    lower = jnp.tril(raw, -1) * jnp.exp(half_log)
+    return params.replace(chol_raw=lower + jnp.diag(jnp.diagonal(raw) + half_log))
+
+
 def _hidden_widths(variables) -> tuple[int, ...]:
     """The hidden widths of an MLP, read off its (static) parameter shapes."""
     layers = variables["params"]

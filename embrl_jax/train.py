@@ -207,6 +207,7 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
             action_std=policy_std(policy_state),
             eval_abs_action=abs_action,
             eval_saturation=saturation,
+            noise_variance=infos.noise_variance[-1],
         )
         return new_state, metrics
 

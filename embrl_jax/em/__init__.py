@@ -75,7 +75,7 @@ from embrl_jax.em.fit import (
 )
 from embrl_jax.em.mstep import MStepInfo, MStepState, gated_m_steps, gated_update
 from embrl_jax.em.reward import faulty_trajectories, fit_reward, transition_rows
-from embrl_jax.em.step import EMInfo, model_learning_step, subsample_posterior
+from embrl_jax.em.step import EMInfo, model_learning_step, searched_noise, subsample_posterior
 
 __all__ = [
     "Batch",
@@ -105,6 +105,7 @@ __all__ = [
     "model_learning_step",
     "noise_floor",
     "scored_observations",
+    "searched_noise",
     "subsample_posterior",
     "transition_rows",
 ]

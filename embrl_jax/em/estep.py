@@ -121,12 +121,16 @@ class EStep(NamedTuple):
     # particle posterior's observation terms are its E-step's (the Gaussian one's are None)
     expected_log_joint: Callable[..., jax.Array]
     means: Callable[[Any], jax.Array]  # posterior (..., ) -> its means (..., T+1, D)
+    # (key, ssm, observations (T+1, O), actions (T, A), observation_log_prob) -> () the filter's log p(o | a)
+    # under ``ssm``: exact for the EKF's linearization, the PF's unbiased-likelihood estimate's log with particles
+    log_likelihood: Callable[..., jax.Array]
 
 
 def make_e_step(config: EMConfig) -> EStep:
     """``config.estimator``'s E-step: EKF and RTS (``"ekf"``) or particles (``"pf"``, with its smoother and entropy)."""
     if config.estimator == "ekf":
-        return EStep(functools.partial(_gaussian_e_step, config=config), _gaussian_q, lambda posterior: posterior.means)
+        return EStep(functools.partial(_gaussian_e_step, config=config), _gaussian_q, lambda posterior: posterior.means,
+                     functools.partial(_gaussian_log_likelihood, config=config))
     if config.entropy_estimator == "marginal":  # the paper's plug-in on the filter's weighted particles
         filtered_entropy = lambda pf, paths: weighted_particle_entropy(pf.particles, pf.log_weights)
     else:
@@ -136,6 +140,7 @@ def make_e_step(config: EMConfig) -> EStep:
         functools.partial(posterior, config=config, filtered_entropy=filtered_entropy),
         _particle_q,
         lambda posterior: jnp.mean(posterior.trajectories, axis=-3),
+        functools.partial(_particle_log_likelihood, config=config),
     )
 
 
@@ -181,6 +186,26 @@ def _gaussian_q(ssm, posterior, observations, actions, observation_terms=None):
 def _particle_q(ssm, posterior, observations, actions, observation_terms=None):
     return particle_expected_log_joint(ssm, posterior.trajectories, observations, actions,
                                        observation_terms=observation_terms)
+
+
+def _gaussian_log_likelihood(key, ssm, observations, actions, observation_log_prob, *, config):
+    del key, observation_log_prob  # deterministic; Gaussian observation model
+    return extended_kalman_filter(ssm, observations, actions, outlier_threshold=config.outlier_threshold).log_likelihood
+
+
+def _particle_log_likelihood(key, ssm, observations, actions, observation_log_prob, *, config):
+    pf = bootstrap_particle_filter(
+        key,
+        ssm,
+        observations,
+        actions,
+        config.num_particles,
+        resampling=config.resampling,
+        ess_threshold=config.ess_threshold,
+        observation_log_prob=observation_log_prob,
+        outlier_threshold=config.outlier_threshold,
+    )
+    return pf.log_likelihood
 
 
 def _gaussian_e_step(key, filter_ssm, model_ssm, observations, actions, select, observation_log_prob, *, config):

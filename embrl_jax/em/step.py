@@ -7,6 +7,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from embrl_jax import models
@@ -35,6 +36,7 @@ class EMInfo(NamedTuple):
     num_dropped: jax.Array  # () int32 trajectories left out of the batch means: at the last E-step run, those
     # whose posterior or ELBO was not finite; in a regression step, those with an inf or a non-finite action
     num_non_finite: jax.Array  # () int32 updates rejected because the candidate (or its loss) was not finite
+    noise_factor: jax.Array = np.float32(1.0)  # () the factor EMConfig.noise_search applied to Q_phi (1: none)
 
 
 class _Context(NamedTuple):
@@ -237,6 +239,53 @@ def _em_iteration(ctx: _Context, carry: _EMCarry, inputs) -> tuple[_EMCarry, Non
     return jax.lax.cond(carry.active, run, lambda c: c, carry), None
 
 
+def searched_noise(
+    key: jax.Array, dynamics: models.DynamicsParams, batch: Batch, env, config: EMConfig
+) -> tuple[models.DynamicsParams, jax.Array]:
+    """``Q_phi`` times the factor of ``config.noise_search`` under which the batch is most likely (an ECME step).
+
+    EM moves a transition noise slowly when the observations are much noisier
+    than the dynamics: the M-step's ``Q_phi`` is nearly the noise the E-step
+    smoothed with. ECME (Liu & Rubin, Biometrika 1994) maximizes such a
+    parameter over the observed data's likelihood instead of EM's ``Q``: here
+    over a scalar factor ``c`` of ``Q_phi``, by the E-step's filter
+    (``EStep.log_likelihood``) on the learned model with noise ``c Q_phi``
+    (its own, not the E-step's inflated ``Q_hat``), every factor with the
+    same keys (common random numbers). The batch mean counts the trajectories
+    whose log-likelihood is finite under every factor; the factor 1.0 (kept
+    on ties and when no trajectory counts) leaves ``phi`` as it is, so the
+    estimated likelihood never falls.
+
+    Args:
+      key: PRNG key of the particle filters.
+      dynamics: the learned parameters.
+      batch: ``Batch`` of B trajectories.
+      env: the task's known parts (as for ``model_learning_step``).
+      config: ``noise_search`` (not None), ``min_noise`` and the estimator's settings.
+
+    Returns:
+      ``(dynamics with Q_phi scaled and floored, () the factor)``.
+    """
+    dtype = jnp.result_type(dynamics.chol_raw)
+    factors = jnp.asarray(config.noise_search, dtype)
+    e_step = make_e_step(config)
+    keys = jax.random.split(key, batch.actions.shape[0])
+    obs_log_prob = getattr(env, "observation_log_prob", None)
+
+    def batch_log_likelihood(factor):
+        ssm = models.dynamics_ssm(noise_floor(models.scale_noise(dynamics, factor), config), env)
+        one = lambda k, o, a: e_step.log_likelihood(k, ssm, o, a, obs_log_prob)
+        return jax.vmap(one)(keys, batch.observations, batch.actions)
+
+    values = jax.vmap(batch_log_likelihood)(factors)  # (K, B)
+    valid = jnp.all(jnp.isfinite(values), axis=0)
+    means = jax.vmap(lambda v: _masked_mean(v, valid))(values)
+    keep = config.noise_search.index(1.0)
+    best = jnp.argmax(means)
+    best = jnp.where(jnp.any(valid) & (means[best] > means[keep]), best, keep)
+    return noise_floor(models.scale_noise(dynamics, factors[best]), config), factors[best]
+
+
 def _check_batch(batch: Batch, config: EMConfig, prior_ssm: GaussianSSM | None, env) -> None:
     observations, actions = batch.observations, batch.actions
     if actions.ndim != 3:
@@ -315,10 +364,14 @@ def model_learning_step(
     )
     key_em, key_reward = jax.random.split(key)
     keys = jax.random.split(key_em, config.em_iterations)
+    dtype = jnp.result_type(state.dynamics.chol_raw)
+    factor = jnp.ones((), dtype)
+    if config.noise_search is not None and not config.known_noise:  # its own key: the other draws stay as they were
+        dynamics, factor = searched_noise(jax.random.fold_in(key, 1), state.dynamics, batch, env, config)
+        state = state._replace(dynamics=dynamics)
     c, _ = jax.lax.scan(
         functools.partial(_em_iteration, ctx), _initial_carry(state, batch), (jnp.arange(config.em_iterations), keys)
     )
-    dtype = jnp.result_type(state.dynamics.chol_raw)
     reward, reward_opt_state, reward_loss = state.reward, state.reward_opt_state, jnp.zeros((), dtype)
     if not env.reward_known:
         reward, reward_opt_state, reward_loss = fit_reward(
@@ -337,5 +390,6 @@ def model_learning_step(
         num_gated=c.num_gated,
         num_dropped=jnp.sum(~c.valid, dtype=jnp.int32),
         num_non_finite=c.non_finite,
+        noise_factor=factor,
     )
     return new_state, info

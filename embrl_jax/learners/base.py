@@ -38,6 +38,7 @@ class LearnInfo(NamedTuple):
     # () fraction of batch trajectories whose M-steps used the smoothed posterior, not the filtered one
     # (em.EMInfo.smoothed_fraction; 0 for the regression learners, NaN for learners without an E-step)
     smoothed_fraction: jax.Array = np.float32(np.nan)
+    noise_variance: jax.Array = np.float32(np.nan)  # () mean diagonal of the learned Q_phi after the step (NaN: none)
 
 
 def no_faults(elbo: jax.Array, accept_rate: jax.Array) -> LearnInfo:
@@ -73,6 +74,7 @@ def info_from_em(info: em.EMInfo) -> LearnInfo:
         num_dropped=info.num_dropped,
         num_gated=info.num_gated,
         smoothed_fraction=info.smoothed_fraction,
+        noise_variance=jnp.mean(info.q_diag),
     )
 
 
