@@ -318,8 +318,8 @@ class PPOConfig:
         return self.batch_size * self.num_updates
 
 
-TRAIN_EM = EMConfig(gate_tolerance=1.0, m_step_samples=8, angle_features=True)
-"""``TrainConfig().em``: ``EMConfig()`` with three changes for training runs, the same for every method.
+TRAIN_EM = EMConfig(gate_tolerance=1.0, m_step_samples=8, angle_features=True, noise_search=(0.5, 1.0, 2.0))
+"""``TrainConfig().em``: ``EMConfig()`` with four changes for training runs, the same for every method.
 
 - ``gate_tolerance=1.0`` nat per trajectory: Adam's steps oscillate by about
   that much near a fit, and a strict gate rejects them and stalls learning
@@ -347,6 +347,25 @@ TRAIN_EM = EMConfig(gate_tolerance=1.0, m_step_samples=8, angle_features=True)
   -66, -35, with both -64, -66, -68, -87, -60, and with neither (the old
   default) -109, -90, -46, -69, -115. The paper's plain MLP is
   ``EMConfig()``'s default, or ``--set em.angle_features=false``.
+- ``noise_search=(0.5, 1.0, 2.0)``: at the start of each model-learning
+  step an ECME step (``em.searched_noise``) keeps whichever of ``Q_phi / 2``,
+  ``Q_phi`` and ``2 Q_phi`` gives the batch the highest filter
+  log-likelihood. Only the EMBRL methods have an E-step, so TSR, OR and ROR
+  are unchanged. Why: EM moves ``Q_phi`` a few per cent per iteration when
+  the observations are much noisier than the dynamics, so P-EMBRL's model
+  trained for most of a run with a noise several times the truth, and its
+  policy lagged TSR's by about three outer steps (Fig. 1 b-d at the former
+  default: P-EMBRL's held-out one-step error at outer step 1 was 3-8x
+  TSR's). Measured on diff_drive, P-EMBRL, 3 seeds (``split(key(0), 3)``,
+  ``Trainer.chunk`` one outer step at a time): without the search the mean
+  ``Q_phi`` diagonal was 0.011-0.012 after outer step 1, 0.007-0.010 after
+  step 3 and 0.0020-0.0025 after step 10 (the task's is 0.001), the held-out
+  one-step error 0.008-0.016 after step 1, 0.002-0.004 after step 4 and
+  0.0012-0.0015 after step 10; with it ``Q_phi`` was 0.0010-0.0043 after
+  step 1 and 0.0006-0.0016 after step 4, the held-out error 0.0023-0.0038,
+  0.0011-0.0012 and 0.0010-0.0012 (TSR's 0.0010). Selected by the model's
+  likelihood, not by returns (final returns -35.1, -36.6, -57.8 against
+  -33.3, -61.5, -46.5 without; TSR's mean -34). ``None`` is the paper's EM.
 
 No weight decay (``weight_decay=0``, the paper's maximum-likelihood
 M-step). A decay of 3 on the dynamics network was the default until every
