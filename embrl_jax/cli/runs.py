@@ -301,7 +301,7 @@ def _metrics_text(path: str) -> str:
 
 # Columns added after run folders were first written: a file without them reads with those cells empty
 # (and a resumed run rewrites it with the current header, see truncate_metrics).
-LATER_COLUMNS = ("num_dropped", "num_gated")
+LATER_COLUMNS = ("num_dropped", "num_gated", "noise_variance")
 
 
 def read_metrics(path: str) -> list[dict]:
