@@ -225,11 +225,21 @@ def _folders(results: str) -> list[str]:
     return found
 
 
+# The records of former defaults, newest first: (folder, title, introduction).
+RECORDS = (
+    ("angle-features", "The former default: angle features, EM's noise without the search",
+     "Produced before `TRAIN_EM.noise_search`; see [angle-features](angle-features/)."),
+    ("raw-angles", "The default before it: raw angles",
+     "Produced before the angle-features default; see [raw-angles](raw-angles/)."),
+)  # fmt: skip
+
+
 def _group(name: str) -> str:
     if "fig1" in name.split("/"):
         return "combined"
-    if name.startswith("raw-angles"):
-        return "former"
+    for record, _, _ in RECORDS:
+        if name.split("/")[0] == record:
+            return record
     return "current" if name in PANELS + ("fig1f", "table3") else "other"
 
 
@@ -240,10 +250,10 @@ def results_markdown(results: str) -> str:
         groups.setdefault(_group(name), []).append(name)
     lines = [HEADER]
     for group, title, intro in (
-        ("current", "The current default: angle features", ""),
+        ("current", "The current default", ""),
         ("other", "Other experiments", "Each at the settings its command names."),
-        ("former", "The former default: raw angles", "Produced before the angle-features default; see [raw-angles](raw-angles/)."),
-    ):  # fmt: skip
+        *RECORDS,
+    ):
         if not groups.get(group):
             continue
         lines += [f"## {title}", ""] + ([intro, ""] if intro else [])
