@@ -198,7 +198,7 @@ def aggregate_section(folder: str) -> list[str]:
     lines = ["## [aggregate](aggregate/) — IQM with bootstrap intervals, P(P-EMBRL > method)", ""]
     lines += [
         "Normalized per panel by TSR's median; a run has failed below 0.5. Made by",
-        "`python -m experiments.aggregate` (failed runs of the former default: [failed_runs.md](aggregate/failed_runs.md)).",
+        "`python -m experiments.aggregate` (failed runs of the former defaults: [failed_runs.md](aggregate/failed_runs.md)).",
         "",
         "| panel | method | seeds | IQM [95% bootstrap] | normalized mean | failed | P(P-EMBRL > method) |",
         "|---|---|---|---|---|---|---|",
