@@ -11,6 +11,10 @@ behind several of them are in ``experiments/README.md``.
 maximum-likelihood EM with a strict gate); a training run uses the named
 presets ``TRAIN_EM`` and ``TRAIN_PPO``, which say where they differ and why.
 ``DreamerConfig`` lives with the DreamerV3 baseline (``embrl_jax.dreamer``).
+
+Length: over 500 lines because every setting and the measurement behind
+each non-obvious default live here, next to the field they justify; the
+code is the four dataclasses and their checks.
 """
 
 from __future__ import annotations
@@ -256,6 +260,8 @@ class PPOConfig:
       max_grad_norm: global-norm clip; 0.5 guards against outlier returns in a learned model.
       hidden_sizes: tanh MLP widths of policy and critic; (64, 64) suffices for low-dimensional states.
       init_log_std: initial log-std; -0.5 (std ~0.6) explores [-1, 1] actions without saturating the clip.
+      min_log_std: floor on the policy's log-std, kept by projecting after every gradient step (None: off); a policy
+        whose exploration collapses early stops improving even in an accurate model.
       angle_features: the policy and critic see the angle coordinates of their input as (sin, cos); TRAIN_PPO turns it on.
       normalize_observations: running standardization of inputs; off, as task states are O(1) and heavy-tailed.
       normalize_advantages: per-minibatch standardization, which makes the rate independent of reward scale.
@@ -278,6 +284,7 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     hidden_sizes: tuple[int, ...] = (64, 64)
     init_log_std: float = -0.5
+    min_log_std: float | None = None
     angle_features: bool = False
     normalize_observations: bool = False
     normalize_advantages: bool = True
@@ -293,6 +300,11 @@ class PPOConfig:
         for name in ("vf_coef", "ent_coef", "action_bound_coef"):
             _nonnegative(f"PPOConfig.{name}", getattr(self, name))
         checks.number_in("PPOConfig.init_log_std", self.init_log_std, -math.inf, math.inf, True, True)
+        if self.min_log_std is not None:
+            checks.number_in("PPOConfig.min_log_std", self.min_log_std, -math.inf, math.inf, True, True)
+            if self.min_log_std > self.init_log_std:
+                raise ValueError(f"PPOConfig.min_log_std ({self.min_log_std}) must be <= init_log_std "
+                                 f"({self.init_log_std})")
         for name in ("anneal_lr", "angle_features", "normalize_observations", "normalize_advantages"):
             checks.boolean(f"PPOConfig.{name}", getattr(self, name))
         _widths("PPOConfig.hidden_sizes", self.hidden_sizes)

@@ -104,6 +104,7 @@ __all__ = [
     "collect_rollout",
     "episode_returns",
     "evaluate",
+    "floor_log_std",
     "gae",
     "normalize_observation",
     "orthogonal_init",
@@ -527,6 +528,22 @@ def collect_rollout(
     return jax.lax.scan(_step, env_state, jax.random.split(key, num_steps))
 
 
+def floor_log_std(params: PPOParams, min_log_std: float | None) -> PPOParams:
+    """``params`` with the policy's log-std raised to ``min_log_std`` (``PPOConfig.min_log_std``; None: as it is).
+
+    A projection after each gradient step: whatever the gradient, the
+    policy's standard deviation stays at least ``exp(min_log_std)``.
+    """
+    if min_log_std is None:
+        return params
+
+    def floor(path, leaf):
+        named = getattr(path[-1], "key", None) == "log_std"
+        return jnp.maximum(leaf, jnp.asarray(min_log_std, leaf.dtype)) if named else leaf
+
+    return params._replace(policy=jax.tree_util.tree_map_with_path(floor, params.policy))
+
+
 def _optimizer(config: PPOConfig) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate, eps=_ADAM_EPS))
 
@@ -579,7 +596,8 @@ def ppo_update(
             grads, info = grad_fn(carry.params, minibatch, config, action_bounds)
             updates, opt_state = optimizer.update(grads, carry.opt_state, carry.params)
             updates = jax.tree.map(lambda u: (lr_scale * u).astype(u.dtype), updates)
-            return _SGDCarry(optax.apply_updates(carry.params, updates), opt_state), info
+            params = floor_log_std(optax.apply_updates(carry.params, updates), config.min_log_std)
+            return _SGDCarry(params, opt_state), info
 
         return jax.lax.scan(_minibatch, carry, minibatches)
 

@@ -595,3 +595,30 @@ def test_angle_features_reject_bad_dims_and_observation_normalization():
     with pytest.raises(ValueError, match="normalize_observations"):
         config = _small_config(angle_features=True, normalize_observations=True)
         ppo_init(jax.random.PRNGKey(0), config, obs_dim=2, action_dim=1, angle_dims=(0,))
+
+
+@pytest.mark.parametrize("floor", [None, -1.0])
+def test_log_std_floor_holds_under_a_gradient_that_shrinks_the_std(floor):
+    # Every sampled action equals the policy's mean and has a positive advantage: the clipped objective then
+    # gains by narrowing the Gaussian around it, so each step pushes the log-std down. With the floor the
+    # projection keeps it at the floor; without, it falls below.
+    config = PPOConfig(num_envs=4, rollout_length=8, num_epochs=20, num_minibatches=2, learning_rate=0.05,
+                       clip_eps=10.0, init_log_std=-0.5, min_log_std=floor, hidden_sizes=(8,),
+                       normalize_advantages=False)  # fmt: skip
+    state = ppo.ppo_init(jax.random.key(0), config, 3, 2)
+    observations = jax.random.normal(jax.random.key(1), (32, 3))
+    mean, log_std = models.policy_net(state.params.policy).apply(state.params.policy, observations)
+    log_probs = models.action_distribution(mean, log_std).log_prob(mean)
+    zeros = jnp.zeros(32)
+    batch = ppo.UpdateBatch(observations, mean, log_probs, zeros, jnp.linspace(0.5, 1.5, 32), zeros)
+    params, _, _ = jax.jit(lambda k: ppo.ppo_update(k, state.params, state.opt_state, batch, config))(jax.random.key(2))
+    log_std = np.asarray(params.policy["params"]["log_std"])
+    if floor is None:
+        assert np.all(log_std < -1.2), log_std  # the gradient really shrinks it well past where the floor would be
+    else:
+        np.testing.assert_array_equal(log_std, np.full(2, -1.0, np.float32))
+
+
+def test_log_std_floor_must_not_exceed_the_initial_log_std():
+    with pytest.raises(ValueError, match=r"PPOConfig.min_log_std \(0.0\) must be <= init_log_std \(-0.5\)"):
+        PPOConfig(min_log_std=0.0)

@@ -59,8 +59,10 @@ def _sample(hint, default):
     if hint is str:
         return default + "-x"
     if typing.get_origin(hint) is tuple:
-        return (3, 5)
+        return (3, 5) if typing.get_args(hint)[0] is int else (0.25, 1.0, 4.0)
     inner = set(typing.get_args(hint)) - {type(None)}
+    if len(inner) == 1 and typing.get_origin(next(iter(inner))) is tuple:  # an optional tuple
+        return _sample(next(iter(inner)), None) if default is None else None
     assert inner in ({int}, {float}) and type(None) in typing.get_args(hint), hint
     return (4 if inner == {int} else 2.5) if default is None else None
 

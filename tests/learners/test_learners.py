@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import envs
-from embrl_jax import em, linalg
+from embrl_jax import em, linalg, models
 from embrl_jax.filters.kalman import ekf_init, ekf_step
 from embrl_jax.config import METHOD_FACTS
 from embrl_jax.learners import LEARNERS, METHODS, TRAINERS, make_learner
@@ -68,6 +68,13 @@ def test_every_method_runs_and_does_its_part(method):
         assert rate in (0.0, 0.5, 1.0), rate
     else:  # nothing gated: a regression's finite updates are all taken, a fixed model counts as accepted
         assert rate == 1.0, rate
+    # The learned Q_phi's mean diagonal where the step learns one (EM, TSR, OR); NaN for the others.
+    noise = float(metrics.noise_variance[0])
+    if METHOD_FACTS[method].kind in ("embrl", "tsr", "or"):
+        q = np.mean(np.diagonal(np.asarray(models.noise_cov(state.model.dynamics))))
+        assert noise == pytest.approx(q, rel=1e-6)
+    else:
+        assert np.isnan(noise), noise
 
 
 @pytest.mark.parametrize("method, learns_from", [("or", "observations"), ("tsr", "states")])
