@@ -178,6 +178,7 @@ class OfflineMetrics(NamedTuple):
     accept_rate: jax.Array  # (S,) accepted-update fraction of each model-learning step
     smoothed_fraction: jax.Array  # (S,) fraction of batch trajectories whose M-step used the smoothed posterior
     ppo_return: jax.Array  # () mean episode return inside the learned model in the last PPO updates
+    selected_step: jax.Array  # () int32 model-learning steps behind the kept model (all of them without holdout)
 
 
 def _first(dataset: TaskTrajectory) -> TaskTrajectory:
@@ -185,7 +186,7 @@ def _first(dataset: TaskTrajectory) -> TaskTrajectory:
 
 
 def make_offline(
-    env, config: TrainConfig, learn_env=None
+    env, config: TrainConfig, learn_env=None, holdout: int = 0
 ) -> Callable[[jax.Array, TaskTrajectory], tuple[OfflineState, OfflineMetrics]]:
     """Offline learning of ``config.method`` on a fixed dataset, then evaluation on ``env``.
 
@@ -206,6 +207,11 @@ def make_offline(
         more than ``env``'s (e.g. landmark detections pre-aligned with the
         localized state, ``envs.landmark_aligned``); its learner must have
         the same model state as ``env``'s. Default ``env``.
+      holdout: the dataset's last ``holdout`` trajectories are not learned
+        from but held out for early stopping (``train.learn_and_optimize``'s
+        ``heldout``: the model-learning step whose model scores best on them
+        by the learner's ``heldout_score`` is the one PPO trains in and the
+        policy runs through); 0, the default, learns from all of them.
 
     Returns:
       ``learn_offline(key, dataset) -> (OfflineState, OfflineMetrics)`` for
@@ -215,20 +221,31 @@ def make_offline(
     """
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
+    if not (isinstance(holdout, int) and not isinstance(holdout, bool) and holdout >= 0):
+        raise ValueError(f"holdout must be an int >= 0, got {holdout!r}")
     learn_env = env if learn_env is None else learn_env
     learner = make_learner(learn_env, config)
+    if holdout and learner.heldout_score is None:
+        raise ValueError(f"holdout: {config.method} defines no held-out score to early-stop on")
     executor = make_learner(env, config) if learn_env is not env else learner
 
     def learn_offline(key: jax.Array, dataset: TaskTrajectory) -> tuple[OfflineState, OfflineMetrics]:
         key_model, key_policy, key_learn, key_ppo, key_eval = jax.random.split(key, 5)
-        size = int(dataset.actions.shape[0])
-        buf = replay.buffer_add(replay.buffer_init(_first(dataset), size), dataset)
+        size = int(dataset.actions.shape[0]) - holdout
+        if size < config.batch_size:
+            raise ValueError(f"holdout={holdout} leaves {size} of {size + holdout} trajectories to learn from, "
+                             f"fewer than batch_size={config.batch_size}")
+        heldout = jax.tree.map(lambda x: x[size:], dataset) if holdout else None
+        train_set = jax.tree.map(lambda x: x[:size], dataset)
+        buf = replay.buffer_add(replay.buffer_init(_first(train_set), size), train_set)
         # Under vmap the runs are initialized one after another: flax's orthogonal initializer (ROR's LSTM) runs
         # LAPACK's QR, whose batched CPU kernel deadlocked XLA's 2-thread pool with 5 runs vmapped.
         model = jax.custom_batching.sequential_vmap(learner.init)(key_model)
         policy = ppo.ppo_init(key_policy, config.ppo, learner.policy_dim, env.action_dim, learner.policy_angle_dims)
         start = TrainState(model, policy, buf, key, jnp.zeros((), jnp.int32))
-        model, policy, infos, ppo_info = learn_and_optimize(key_learn, key_ppo, learner, config, start, buf)
+        model, policy, infos, ppo_info, selected = learn_and_optimize(
+            key_learn, key_ppo, learner, config, start, buf, heldout
+        )
         evals = policy_episodes(key_eval, env, executor, model, policy, config.eval_episodes)
         metrics = OfflineMetrics(
             returns=jnp.sum(evals.rewards, axis=-1),
@@ -238,6 +255,7 @@ def make_offline(
             accept_rate=infos.accept_rate,
             smoothed_fraction=jnp.broadcast_to(infos.smoothed_fraction, infos.elbo.shape),
             ppo_return=jnp.nanmean(ppo_info.episode_return[-5:]),
+            selected_step=selected,
         )
         return OfflineState(model, policy), metrics
 

@@ -31,8 +31,10 @@ import jax.numpy as jnp
 
 from embrl_jax import buffer as replay
 from embrl_jax import ppo
+from embrl_jax.em import keep_finite
 from embrl_jax.config import EXECUTION_FILTERS, POLICY_UPDATES, PRIOR_STEPS, TrainConfig
 from embrl_jax.learners import TRAINERS, ModelLearner, make_learner
+from embrl_jax.learners.base import LearnInfo
 from embrl_jax.metrics import Metrics
 from embrl_jax.rollout import Execution, explore, run_policy
 from embrl_jax.task import TaskTrajectory
@@ -106,12 +108,31 @@ def action_diagnostics(env, evals: Execution) -> tuple[jax.Array, jax.Array]:
     return jnp.mean(jnp.abs(evals.actions)), jnp.mean(at_bound.astype(evals.actions.dtype))
 
 
-def learn_and_optimize(key_model, key_ppo, learner: ModelLearner, config: TrainConfig, state: TrainState, buf):
+class Learned(NamedTuple):
+    """What ``learn_and_optimize`` returns."""
+
+    model: Any  # the model state: the last, or with held-out data the best-scoring one
+    policy: ppo.PPOState
+    infos: LearnInfo  # (model_steps,) per model-learning step
+    ppo_info: ppo.PPOInfo  # the last PPO call's
+    selected: jax.Array  # () int32 model-learning steps behind the returned model (model_steps without held-out data)
+
+
+def learn_and_optimize(
+    key_model, key_ppo, learner: ModelLearner, config: TrainConfig, state: TrainState, buf, heldout=None
+) -> Learned:
     """``model_steps`` model-learning steps on buffer batches and PPO in the learned model, as ``policy_updates`` says.
 
     One outer step's learning without its data collection (Algorithm 1 lines
     7-16): ``train``'s outer step and the offline protocol
     (``embrl_jax.offline``) share it.
+
+    With ``heldout`` (a batched ``TaskTrajectory`` the buffer does not hold)
+    the model is early-stopped: after each model-learning step the learner's
+    ``heldout_score`` of the new model is compared with the best so far (the
+    starting model's at first), the better one is kept, PPO trains in the
+    kept one, and the kept one is returned. The model-learning steps go on
+    from the latest model either way.
 
     Args:
       key_model, key_ppo: PRNG keys of the model steps and of PPO.
@@ -119,33 +140,60 @@ def learn_and_optimize(key_model, key_ppo, learner: ModelLearner, config: TrainC
       config: ``model_steps``, ``batch_size``, ``policy_updates``, ``ppo``.
       state: the ``TrainState`` whose model and policy are trained.
       buf: the replay buffer the batches are drawn from.
+      heldout: optional held-out trajectories for early stopping.
 
     Returns:
-      ``(model state, policy state, LearnInfo (model_steps,), the last PPO call's PPOInfo)``.
+      ``Learned``.
+
+    Raises:
+      ValueError: with ``heldout`` for a learner without a ``heldout_score``.
     """
+    if heldout is not None and learner.heldout_score is None:
+        raise ValueError("early stopping on held-out data needs a learner with a heldout_score")
 
-    def model_step(model_state, key):
-        """One model-learning step on a batch from the buffer."""
+    def model_step(carry, key):
+        """One model-learning step on a batch from the buffer; with held-out data, keep the better model."""
+        model_state, best = carry
         batch = replay.buffer_sample(key, buf, config.batch_size)
-        return learner.step(jax.random.fold_in(key, 1), model_state, batch)
+        model_state, info = learner.step(jax.random.fold_in(key, 1), model_state, batch)
+        if heldout is not None:
+            score = learner.heldout_score(model_state, heldout)
+            better = score > best.score
+            best = _Best(keep_finite(better, model_state, best.model), jnp.where(better, score, best.score),
+                         jnp.where(better, best.steps + 1, best.selected), best.steps + 1)  # fmt: skip
+        else:
+            best = best._replace(model=model_state, selected=best.steps + 1, steps=best.steps + 1)
+        return (model_state, best), info
 
+    start_score = learner.heldout_score(state.model, heldout) if heldout is not None else jnp.zeros(())
+    zero = jnp.zeros((), jnp.int32)
+    best = _Best(state.model, start_score, zero, zero)
     model_keys = jax.random.split(key_model, config.model_steps)
     if config.policy_updates == "outer_step":
-        model_state, infos = jax.lax.scan(model_step, state.model, model_keys)
-        policy_state, ppo_info = ppo.ppo_train(key_ppo, state.policy, learner.mdp(model_state), config.ppo)
-        return model_state, policy_state, infos, ppo_info
+        (_, best), infos = jax.lax.scan(model_step, (state.model, best), model_keys)
+        policy_state, ppo_info = ppo.ppo_train(key_ppo, state.policy, learner.mdp(best.model), config.ppo)
+        return Learned(best.model, policy_state, infos, ppo_info, best.selected)
     per_step = dataclasses.replace(config.ppo, num_updates=config.ppo.num_updates // config.model_steps)
 
     def _step(carry, keys):
-        """Algorithm 1's inner loop: a model-learning step, then PPO in the model it produced."""
-        model_state, policy_state = carry
-        model_state, info = model_step(model_state, keys[0])
-        policy_state, ppo_info = ppo.ppo_train(keys[1], policy_state, learner.mdp(model_state), per_step)
-        return (model_state, policy_state), (info, ppo_info)
+        """Algorithm 1's inner loop: a model-learning step, then PPO in the model it produced (or kept)."""
+        models_, policy_state = carry
+        models_, info = model_step(models_, keys[0])
+        policy_state, ppo_info = ppo.ppo_train(keys[1], policy_state, learner.mdp(models_[1].model), per_step)
+        return (models_, policy_state), (info, ppo_info)
 
     keys = (model_keys, jax.random.split(key_ppo, config.model_steps))
-    (model_state, policy_state), (infos, ppo_infos) = jax.lax.scan(_step, (state.model, state.policy), keys)
-    return model_state, policy_state, infos, jax.tree.map(lambda x: x[-1], ppo_infos)
+    ((_, best), policy_state), (infos, ppo_infos) = jax.lax.scan(_step, ((state.model, best), state.policy), keys)
+    return Learned(best.model, policy_state, infos, jax.tree.map(lambda x: x[-1], ppo_infos), best.selected)
+
+
+class _Best(NamedTuple):
+    """The early-stopping carry: the kept model, its held-out score, its step count, steps taken."""
+
+    model: Any
+    score: jax.Array  # ()
+    selected: jax.Array  # () int32
+    steps: jax.Array  # () int32
 
 
 def make_trainer(env, config: TrainConfig) -> Trainer:
@@ -188,7 +236,7 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
         data = episodes(key_collect, state, config.trajectories_per_step, config.exploration_cov).trajectory()
         buf = replay.buffer_add(state.buffer, data)
 
-        model_state, policy_state, infos, ppo_info = learn_and_optimize(key_model, key_ppo, learner, config, state, buf)
+        model_state, policy_state, infos, ppo_info, _ = learn_and_optimize(key_model, key_ppo, learner, config, state, buf)
         new_state = TrainState(model_state, policy_state, buf, key, state.outer_step + 1)
         evals = episodes(key_eval, new_state, config.eval_episodes, None)
         abs_action, saturation = action_diagnostics(env, evals)
@@ -243,12 +291,14 @@ def make_train(env, config: TrainConfig) -> Callable[[jax.Array], tuple[TrainSta
 
 __all__ = [
     "EXECUTION_FILTERS",
+    "Learned",
     "POLICY_UPDATES",
     "PRIOR_STEPS",
     "TrainConfig",
     "TrainState",
     "Trainer",
     "estimation_error",
+    "learn_and_optimize",
     "make_train",
     "make_trainer",
     "policy_episodes",

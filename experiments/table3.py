@@ -1,7 +1,8 @@
 """Table 3: offline landmark navigation, the paper's real-robot protocol (§VII-C) in simulation.
 
     python -m experiments.table3 [--methods p-embrl,tsr,or,ror] [--datasets 5] [--runs 5] [--seeds N]
-        [--prealign] [--model-steps 50] [--ppo-updates 200] [--set FIELD=VALUE]... [--out results/table3]
+        [--prealign] [--holdout K] [--model-steps 50] [--ppo-updates 200] [--set FIELD=VALUE]...
+        [--out results/table3]
 
 Protocol. ``--datasets`` datasets (dataset ``d`` from key ``fold_in(key(0),
 d)``), each ``--trajectories`` (50) episodes of ``--horizon`` (60) steps on
@@ -42,8 +43,11 @@ Writes to ``--out`` (default ``results/table3``, ``results/table3/prealigned``
 with ``--prealign``): ``runs.csv`` (one row per dataset, run and method:
 ``dataset, run, method, return, wall``, then the filter's estimation error,
 the one-step model error on the dataset's true states, the final ELBO,
-accepted-update fraction, smoothed fraction, last PPO return and the
-``commit`` of the code that ran it), ``steps.csv``
+accepted-update fraction, smoothed fraction, last PPO return, the
+``commit`` of the code that ran it and the ``selected_step``: the
+model-learning steps behind the model the policy used, all of them unless
+``--holdout K`` early-stops on each dataset's last K trajectories, which
+every method then does not learn from), ``steps.csv``
 (per model-learning step: ELBO, accepted fraction, smoothed fraction),
 ``summary.csv`` (per method: mean, 95% Student-t half-width, median, min,
 max of the returns over all runs, the normalized score (mean - random) /
@@ -109,6 +113,7 @@ SMOOTHING_METHODS = ("p-embrl", "ek-embrl", "ek-embrl-1", "ek-embrl-2")  # learn
 RUN_COLUMNS = (
     "dataset", "run", "method", "return", "wall",
     "estimation_error", "model_error", "elbo", "accept_rate", "smoothed_fraction", "ppo_return", "commit",
+    "selected_step",
 )  # fmt: skip
 STEP_COLUMNS = ("dataset", "run", "method", "step", "elbo", "accept_rate", "smoothed_fraction")
 SUMMARY_COLUMNS = (
@@ -139,6 +144,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model-steps", type=positive_int, default=OFFLINE_MODEL_STEPS)
     parser.add_argument("--ppo-updates", type=positive_int, default=OFFLINE_PPO_UPDATES)
     parser.add_argument("--eval-episodes", type=positive_int, default=None, help="default: TrainConfig's 8")
+    parser.add_argument("--holdout", type=int, default=0, metavar="K",
+                        help="hold out each dataset's last K trajectories and early-stop on them "
+                        "(embrl_jax.offline.make_offline's holdout; default 0: learn from all)")
     parser.add_argument("--tiny", action="store_true", help="tiny networks and particles (smoke tests)")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="a TrainConfig setting for every method (repeatable), e.g. em.weight_decay=3; needs --out")
@@ -182,7 +190,8 @@ def config(args, method: str, **em_changes) -> TrainConfig:
 
 
 def _setup(args, runs: int) -> dict:
-    return {
+    holdout = {"holdout": args.holdout} if args.holdout else {}  # absent at 0, as the records before it were made
+    return holdout | {
         "task": TASK,
         "horizon": args.horizon,
         "trajectories": args.trajectories,
@@ -302,6 +311,7 @@ def _block_rows(
             "model_error": float(m.model_error[r]), "elbo": float(m.elbo[r, -1]),
             "accept_rate": float(np.mean(m.accept_rate[r])), "smoothed_fraction": fraction,
             "ppo_return": float(m.ppo_return[r]), "commit": code or "unknown",
+            "selected_step": int(m.selected_step[r]),
         })  # fmt: skip
         for s in range(m.elbo.shape[1]):
             steps.append({
@@ -402,7 +412,8 @@ def run(args, arms: dict[str, TrainConfig], title: str, default_out: str, comman
             _write_json(os.path.join(out, "setup.json"), record)
             data = make_dataset(env, learn_env, d, args.trajectories) if data is None else data
             if name not in compiled:
-                compiled[name] = jax.jit(jax.vmap(make_offline(env, cfg, learn_env), in_axes=(0, None)))
+                offline = make_offline(env, cfg, learn_env, holdout=args.holdout)
+                compiled[name] = jax.jit(jax.vmap(offline, in_axes=(0, None)))
             start = time.perf_counter()
             _, metrics = compiled[name](run_keys(d, runs), data)
             metrics = jax.block_until_ready(metrics)

@@ -145,6 +145,7 @@ def test_table3_script_writes_its_files_and_resumes(tmp_path, landmark, monkeypa
     assert _text(os.path.join(out, "runs.csv")) == before
     # Each row names the code that ran it; a resumed run lists its command once.
     assert {r["commit"] for r in runs} == {commit() or "unknown"}
+    assert {r["selected_step"] for r in runs} == {"2"}  # without --holdout the model of the last of 2 steps
     with open(os.path.join(out, "setup.json")) as f:
         record = json.load(f)
     assert len(record["commands"]) == 1 and record["machines"] == [record["machine"]] != ["another machine"]
@@ -158,6 +159,11 @@ def test_the_smoothed_fraction_is_averaged_over_the_steps_that_choose():
     assert table3.choice_steps(config(gate_smoothing_steps=None)) == 20
     assert table3.choice_steps(config(gate_smoothing=False)) == 20  # always smoothed: the fraction is 1
     assert table3.choice_steps(_tiny("tsr")) == 0
+
+
+def test_holdout_enters_the_setup_only_when_asked():
+    assert "holdout" not in table3._setup(_flags(*TINY_BUDGET), 2)  # the records made before it keep their setup
+    assert table3._setup(_flags(*TINY_BUDGET, "--holdout", "10"), 2)["holdout"] == 10
 
 
 def test_set_changes_every_methods_config_and_needs_an_out():

@@ -75,7 +75,7 @@ from embrl_jax.em.fit import (
 )
 from embrl_jax.em.mstep import MStepInfo, MStepState, gated_m_steps, gated_update
 from embrl_jax.em.reward import faulty_trajectories, fit_reward, transition_rows
-from embrl_jax.em.step import EMInfo, model_learning_step, searched_noise, subsample_posterior
+from embrl_jax.em.step import EMInfo, batch_log_likelihood, model_learning_step, searched_noise, subsample_posterior
 
 __all__ = [
     "Batch",
@@ -88,6 +88,7 @@ __all__ = [
     "MStepState",
     "ParticlePosterior",
     "all_finite",
+    "batch_log_likelihood",
     "dynamics_optimizer",
     "e_step",
     "em_init",

@@ -239,6 +239,24 @@ def _em_iteration(ctx: _Context, carry: _EMCarry, inputs) -> tuple[_EMCarry, Non
     return jax.lax.cond(carry.active, run, lambda c: c, carry), None
 
 
+def batch_log_likelihood(key: jax.Array, dynamics: models.DynamicsParams, batch: Batch, env, config: EMConfig) -> jax.Array:
+    """``(B,)`` the E-step's filter log-likelihood ``log p(o | a)`` of each trajectory under the learned model.
+
+    The filter runs on ``f_phi`` with the model's own noise ``Q_phi`` (not the
+    E-step's inflated ``Q_hat``); ``EStep.log_likelihood`` of
+    ``config.estimator``: exact for the EKF's linearization, the log of the
+    particle filter's unbiased estimate with ``config.num_particles``.
+    Trajectory ``b``'s filter uses ``jax.random.split(key, B)[b]``, so
+    equal keys compare models on common random numbers.
+    """
+    e_step = make_e_step(config)
+    ssm = models.dynamics_ssm(dynamics, env)
+    obs_log_prob = getattr(env, "observation_log_prob", None)
+    keys = jax.random.split(key, batch.actions.shape[0])
+    one = lambda k, o, a: e_step.log_likelihood(k, ssm, o, a, obs_log_prob)
+    return jax.vmap(one)(keys, batch.observations, batch.actions)
+
+
 def searched_noise(
     key: jax.Array, dynamics: models.DynamicsParams, batch: Batch, env, config: EMConfig
 ) -> tuple[models.DynamicsParams, jax.Array]:
@@ -248,12 +266,11 @@ def searched_noise(
     than the dynamics: the M-step's ``Q_phi`` is nearly the noise the E-step
     smoothed with. ECME (Liu & Rubin, Biometrika 1994) maximizes such a
     parameter over the observed data's likelihood instead of EM's ``Q``: here
-    over a scalar factor ``c`` of ``Q_phi``, by the E-step's filter
-    (``EStep.log_likelihood``) on the learned model with noise ``c Q_phi``
-    (its own, not the E-step's inflated ``Q_hat``), every factor with the
-    same keys (common random numbers). The batch mean counts the trajectories
-    whose log-likelihood is finite under every factor; the factor 1.0 (kept
-    on ties and when no trajectory counts) leaves ``phi`` as it is, so the
+    over a scalar factor ``c`` of ``Q_phi``, by ``batch_log_likelihood`` of
+    the learned model with noise ``c Q_phi``, every factor with the same keys
+    (common random numbers). The batch mean counts the trajectories whose
+    log-likelihood is finite under every factor; the factor 1.0 (kept on
+    ties and when no trajectory counts) leaves ``phi`` as it is, so the
     estimated likelihood never falls.
 
     Args:
@@ -266,24 +283,15 @@ def searched_noise(
     Returns:
       ``(dynamics with Q_phi scaled and floored, () the factor)``.
     """
-    dtype = jnp.result_type(dynamics.chol_raw)
-    factors = jnp.asarray(config.noise_search, dtype)
-    e_step = make_e_step(config)
-    keys = jax.random.split(key, batch.actions.shape[0])
-    obs_log_prob = getattr(env, "observation_log_prob", None)
-
-    def batch_log_likelihood(factor):
-        ssm = models.dynamics_ssm(noise_floor(models.scale_noise(dynamics, factor), config), env)
-        one = lambda k, o, a: e_step.log_likelihood(k, ssm, o, a, obs_log_prob)
-        return jax.vmap(one)(keys, batch.observations, batch.actions)
-
-    values = jax.vmap(batch_log_likelihood)(factors)  # (K, B)
+    factors = jnp.asarray(config.noise_search, jnp.result_type(dynamics.chol_raw))
+    scaled = lambda factor: noise_floor(models.scale_noise(dynamics, factor), config)
+    values = jax.vmap(lambda factor: batch_log_likelihood(key, scaled(factor), batch, env, config))(factors)  # (K, B)
     valid = jnp.all(jnp.isfinite(values), axis=0)
     means = jax.vmap(lambda v: _masked_mean(v, valid))(values)
     keep = config.noise_search.index(1.0)
     best = jnp.argmax(means)
     best = jnp.where(jnp.any(valid) & (means[best] > means[keep]), best, keep)
-    return noise_floor(models.scale_noise(dynamics, factors[best]), config), factors[best]
+    return scaled(factors[best]), factors[best]
 
 
 def _check_batch(batch: Batch, config: EMConfig, prior_ssm: GaussianSSM | None, env) -> None:

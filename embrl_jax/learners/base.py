@@ -41,6 +41,13 @@ class LearnInfo(NamedTuple):
     noise_variance: jax.Array = np.float32(np.nan)  # () mean diagonal of the learned Q_phi after the step (NaN: none)
 
 
+def finite_mean(values: jax.Array) -> jax.Array:
+    """Mean of the finite entries of ``values`` (a held-out score); ``-inf`` when none is, so it never wins."""
+    finite = jnp.isfinite(values)
+    total = jnp.sum(jnp.where(finite, values, jnp.zeros_like(values)))
+    return jnp.where(jnp.any(finite), total / jnp.maximum(jnp.sum(finite), 1).astype(values.dtype), -jnp.inf)
+
+
 def no_faults(elbo: jax.Array, accept_rate: jax.Array) -> LearnInfo:
     """A ``LearnInfo`` of a step that drops no trajectory and gates no observation."""
     zero = jnp.zeros((), jnp.int32)
@@ -64,6 +71,9 @@ class ModelLearner(NamedTuple):
     estimates_state: bool  # whether the filter's summary estimates the true state (estimation error is defined)
     # the coordinates of the policy's input that are angles (the networks embed them under PPOConfig.angle_features)
     policy_angle_dims: tuple[int, ...] = ()
+    # () the model's mean log-likelihood per trajectory of held-out data (higher is better), what early
+    # stopping compares (embrl_jax.offline's holdout); None where a learner does not define one
+    heldout_score: Callable[[ModelState, TaskTrajectory], jax.Array] | None = None
 
 
 def info_from_em(info: em.EMInfo) -> LearnInfo:
@@ -120,12 +130,14 @@ def state_space_learner(
     em_config: em.EMConfig,
     execution: Callable[[GaussianSSM], online.OnlineFilter],
     step: Callable[[jax.Array, em.EMState, TaskTrajectory], tuple[em.EMState, LearnInfo]],
+    heldout_score: Callable[[em.EMState, TaskTrajectory], jax.Array] | None = None,
 ) -> ModelLearner:
     """A learner of ``f_phi, Q_phi`` in the task's state space (EMBRL, TSR): everything but its ``step``.
 
     The policy trains in the learned MDP with the task's reward (or a learned
     one where the task's is not known) and runs through ``execution`` on the
-    learned model with ``Q_hat``.
+    learned model with ``Q_hat``; ``heldout_score`` is the learner's
+    ``ModelLearner.heldout_score``.
     """
     reward = state_reward(task_reward(env))
     return ModelLearner(
@@ -138,6 +150,7 @@ def state_space_learner(
         policy_dim=int(env.state_dim),
         estimates_state=True,
         policy_angle_dims=tuple(getattr(env, "angle_dims", ())),
+        heldout_score=heldout_score,
     )
 
 

@@ -19,6 +19,9 @@ from embrl_jax.ssm import GaussianSSM
 from embrl_jax.task import TaskTrajectory
 
 
+HELDOUT_SEED = 0  # the held-out score's particle filters draw with key(HELDOUT_SEED) at every step
+
+
 def learner(
     env,
     em_config: em.EMConfig,
@@ -46,4 +49,10 @@ def learner(
         state, info = em.model_learning_step(key, state, data, env, em_config, prior_ssm=prior_ssm)
         return state, base.info_from_em(info)
 
-    return base.state_space_learner(env, em_config, execution, step)
+    def heldout_score(state: em.EMState, data: TaskTrajectory) -> jax.Array:
+        """Mean filter log-likelihood of the held-out observations (common random numbers: a fixed key)."""
+        batch = em.Batch(data.observations, data.actions, data.rewards)
+        values = em.batch_log_likelihood(jax.random.key(HELDOUT_SEED), state.dynamics, batch, env, em_config)
+        return base.finite_mean(values)
+
+    return base.state_space_learner(env, em_config, execution, step, heldout_score)

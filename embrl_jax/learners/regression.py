@@ -153,6 +153,31 @@ def regression_step(
     return em.EMState(dynamics, opt_state, reward, reward_opt_state, state.step + 1, state.step_scale), info
 
 
+def transition_log_likelihood(dynamics: models.DynamicsParams, inputs: jax.Array, actions: jax.Array) -> jax.Array:
+    """``(B,)`` ``sum_t log N(x_{t+1}; f_phi(x_t, a_t), Q_phi)`` of each trajectory of ``inputs (B, T+1, X)``.
+
+    The regression learners' likelihood of data they did not fit (TSR's true
+    states, OR's observations); transitions with a non-finite entry count 0.
+    """
+    f = models.transition_fn(dynamics)
+    resid = inputs[:, 1:] - jax.vmap(jax.vmap(f))(inputs[:, :-1], actions)
+    valid = jnp.all(jnp.isfinite(resid), axis=-1)
+    resid = jnp.where(valid[..., None], resid, 0.0)
+    chol = models.noise_chol(dynamics)
+    z = linalg.solve_lower(chol, resid.reshape(-1, resid.shape[-1]).T).T.reshape(resid.shape)
+    dim = resid.shape[-1]
+    log_norm = -0.5 * dim * jnp.log(2.0 * jnp.pi) - jnp.sum(jnp.log(jnp.diagonal(chol)))
+    terms = log_norm - 0.5 * jnp.sum(z**2, axis=-1)
+    return jnp.sum(jnp.where(valid, terms, 0.0), axis=-1)
+
+
+def _heldout_score(inputs_of: Callable[[TaskTrajectory], jax.Array]):
+    def heldout_score(state: em.EMState, data: TaskTrajectory) -> jax.Array:
+        return base.finite_mean(transition_log_likelihood(state.dynamics, inputs_of(data), data.actions))
+
+    return heldout_score
+
+
 def _step(em_config: em.EMConfig, learn_reward: bool, inputs_of: Callable[[TaskTrajectory], jax.Array]):
     def step(key: jax.Array, state: em.EMState, batch: TaskTrajectory):
         state, info = regression_step(
@@ -172,8 +197,9 @@ def tsr(env, em_config: em.EMConfig, execution: Callable[[GaussianSSM], online.O
       execution: ``ssm -> OnlineFilter``, the filter the policy runs through on
         the learned model (with the inflated ``Q_hat``, as EMBRL's).
     """
-    step = _step(em_config, not env.reward_known, lambda batch: batch.states)
-    return base.state_space_learner(env, em_config, execution, step)
+    states = lambda batch: batch.states
+    step = _step(em_config, not env.reward_known, states)
+    return base.state_space_learner(env, em_config, execution, step, _heldout_score(states))
 
 
 _ENCODED_MOMENT_SAMPLES = 4096  # Monte Carlo first observations: moments to about 1.5% of a standard deviation
@@ -300,4 +326,5 @@ def observation_regression(env, em_config: em.EMConfig) -> base.ModelLearner:
         policy_dim=dim,
         estimates_state=is_state,
         policy_angle_dims=observation_angle_dims(env),
+        heldout_score=_heldout_score(inputs_of),
     )

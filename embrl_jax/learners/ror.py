@@ -330,6 +330,11 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
             key, state, observations, batch.actions, batch.rewards, em_config, fill, learn_reward
         )
 
+    def heldout_score(state: RORState, data: TaskTrajectory) -> jax.Array:
+        """Minus the regression loss on held-out trajectories (ROR's model has no per-trajectory likelihood here)."""
+        observations = data.observations if flat else regression.encode_batch(encode, data.observations)
+        return -recurrent_regression_loss(state.model, observations, data.actions, fill)
+
     def reward(state: RORState) -> base.RewardFn:
         if learn_reward:
             return models.reward_fn(state.reward)
@@ -351,4 +356,5 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
         estimates_state=False,
         # the policy reads [h, c, o]: the observation's angles sit after the LSTM state
         policy_angle_dims=tuple(2 * cell_size + i for i in regression.observation_angle_dims(env)),
+        heldout_score=heldout_score,
     )
