@@ -414,7 +414,20 @@ def test_eval_reports_every_seed(damaged):
     returns = [float(line.split()[1]) for line in lines[2:]]
     assert np.mean(returns[:8]) == pytest.approx(returns[8], abs=0.01)
     assert lines[-1].endswith("(mean, 95% t-interval over 8 seeds)")
-    assert all(-10.0 <= r <= 10.0 for r in returns)  # |reward| <= 1 + ctrl cost over 10 steps
+    # They are the checkpointed policies' returns: the same evaluation here, with the command's keys
+    # (split(key(--seed), seeds)), on the state the checkpoint holds.
+    import jax
+
+    from embrl_jax.train import make_trainer
+
+    cases = damaged[0]
+    run = runs.read_run(str(cases["eval"]))
+    trainer = make_trainer(runs.make_env(run.env, run.env_constants), run.config)
+    like = jax.vmap(trainer.init)(jax.random.split(jax.random.key(0), run.seeds))
+    state = checkpoint.restore(str(cases["eval"] / "checkpoints"), like)
+    keys = jax.random.split(jax.random.key(0), run.seeds)
+    want = jax.jit(jax.vmap(lambda k, s: trainer.evaluate(k, s, 3)[0]))(keys, state)
+    np.testing.assert_allclose(returns[:8], np.mean(np.asarray(want), axis=1), atol=0.006)
 
 
 @pytest.mark.slow
