@@ -377,7 +377,11 @@ TRAIN_EM = EMConfig(gate_tolerance=1.0, m_step_samples=8, angle_features=True, n
   step 1 and 0.0006-0.0016 after step 4, the held-out error 0.0023-0.0038,
   0.0011-0.0012 and 0.0010-0.0012 (TSR's 0.0010). Selected by the model's
   likelihood, not by returns (final returns -35.1, -36.6, -57.8 against
-  -33.3, -61.5, -46.5 without; TSR's mean -34). ``None`` is the paper's EM.
+  -33.3, -61.5, -46.5 without; TSR's mean -34). Its cost: three filter
+  passes per batch and model-learning step; a 5-seed P-EMBRL pendulum run
+  (``embrl train --seeds 5 --compilation-cache none``) took 314 s with it and
+  283 s without (+11%), one right after the other on the same 2-core
+  machine. ``None`` is the paper's EM.
 
 No weight decay (``weight_decay=0``, the paper's maximum-likelihood
 M-step). A decay of 3 on the dynamics network was the default until every
