@@ -31,8 +31,8 @@ import jax.numpy as jnp
 
 from embrl_jax import buffer as replay
 from embrl_jax import ppo
-from embrl_jax.em import keep_finite
 from embrl_jax.config import EXECUTION_FILTERS, POLICY_UPDATES, PRIOR_STEPS, TrainConfig
+from embrl_jax.em import keep_finite
 from embrl_jax.learners import TRAINERS, ModelLearner, make_learner
 from embrl_jax.learners.base import LearnInfo
 from embrl_jax.metrics import Metrics
