@@ -368,8 +368,9 @@ TRAIN_EM = EMConfig(gate_tolerance=1.0, m_step_samples=8, angle_features=True, n
   trained for most of a run with a noise several times the truth, and its
   policy lagged TSR's by about three outer steps (Fig. 1 b-d at the former
   default: P-EMBRL's held-out one-step error at outer step 1 was 3-8x
-  TSR's). Measured on diff_drive, P-EMBRL, 3 seeds (``split(key(0), 3)``,
-  ``Trainer.chunk`` one outer step at a time): without the search the mean
+  TSR's). Measured on diff_drive, P-EMBRL, 3 seeds (``embrl train --env
+  diff_drive --seeds 3 [--em-noise-search none]``, ``metrics.csv``'s
+  ``noise_variance`` and ``heldout_model_error``): without the search the mean
   ``Q_phi`` diagonal was 0.011-0.012 after outer step 1, 0.007-0.010 after
   step 3 and 0.0020-0.0025 after step 10 (the task's is 0.001), the held-out
   one-step error 0.008-0.016 after step 1, 0.002-0.004 after step 4 and
