@@ -193,8 +193,9 @@ def _gaussian_log_likelihood(key, ssm, observations, actions, observation_log_pr
     return extended_kalman_filter(ssm, observations, actions, outlier_threshold=config.outlier_threshold).log_likelihood
 
 
-def _particle_log_likelihood(key, ssm, observations, actions, observation_log_prob, *, config):
-    pf = bootstrap_particle_filter(
+def _configured_pf(key, ssm, observations, actions, observation_log_prob, config, keep_transition_means=False):
+    """``bootstrap_particle_filter`` with ``config``'s particles, resampling and outlier gate."""
+    return bootstrap_particle_filter(
         key,
         ssm,
         observations,
@@ -204,8 +205,12 @@ def _particle_log_likelihood(key, ssm, observations, actions, observation_log_pr
         ess_threshold=config.ess_threshold,
         observation_log_prob=observation_log_prob,
         outlier_threshold=config.outlier_threshold,
+        keep_transition_means=keep_transition_means,
     )
-    return pf.log_likelihood
+
+
+def _particle_log_likelihood(key, ssm, observations, actions, observation_log_prob, *, config):
+    return _configured_pf(key, ssm, observations, actions, observation_log_prob, config).log_likelihood
 
 
 def _gaussian_e_step(key, filter_ssm, model_ssm, observations, actions, select, observation_log_prob, *, config):
@@ -237,18 +242,8 @@ class _Filtered(NamedTuple):
 def _particle_filtered(key_pf, key_trace, filter_ssm, model_ssm, observations, actions, observation_log_prob, config,
                        filtered_entropy, keep_transition_means) -> _Filtered:
     """The bootstrap PF and ``config.num_smoothed`` ancestor-traced paths, scored by Monte Carlo."""
-    pf = bootstrap_particle_filter(
-        key_pf,
-        filter_ssm,
-        observations,
-        actions,
-        config.num_particles,
-        resampling=config.resampling,
-        ess_threshold=config.ess_threshold,
-        observation_log_prob=observation_log_prob,
-        outlier_threshold=config.outlier_threshold,
-        keep_transition_means=keep_transition_means,  # the backward smoother reuses f(s_t^j, a_t)
-    )
+    # keep_transition_means: the backward smoother reuses f(s_t^j, a_t)
+    pf = _configured_pf(key_pf, filter_ssm, observations, actions, observation_log_prob, config, keep_transition_means)
     if config.outlier_threshold is not None:
         observations = scored_observations(observations, pf.gated)
     traced = ParticlePosterior(trace_ancestors(key_trace, pf, config.num_smoothed))
