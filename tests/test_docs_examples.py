@@ -13,15 +13,15 @@ import sys
 
 import pytest
 
-from tests.compiling import QUICK_XLA_FLAGS
+from tests.compiling import OPTIMIZED_XLA_FLAGS, QUICK_XLA_FLAGS
 from tests.markdown_examples import EXAMPLES, ROOT, RUNNER
 
 # Seconds a page's examples may take; the guides' take under a minute on 2 CPU cores.
 EXAMPLES_LIMIT = 600
-# Pages whose examples spend their time running, not compiling: they compile with XLA's defaults, not
-# the suite's quick settings (tests/compiling.py). The README's loop (the default P-EMBRL, one outer
-# step, two seeds) took 73 s of CPU with the defaults against 122 s with the quick settings, one after
-# the other on a busy 2-core machine.
+# Pages whose examples spend their time running, not compiling: they compile at optimized_jit's level,
+# not with the suite's quick settings (tests/compiling.py). The README's loop (the default P-EMBRL, one
+# outer step, two seeds) compiled and ran in 43 s of CPU at that level, 67 s with XLA's defaults and
+# 93 s with the quick settings, one after the other on a busy 2-core machine.
 EXECUTION_BOUND = ("README.md",)
 
 
@@ -36,7 +36,7 @@ def test_examples_run(page):
     # The session's compilation cache (tests/conftest.py): a program an earlier test or page compiled loads.
     env = {**os.environ, "MPLBACKEND": "Agg", "JAX_COMPILATION_CACHE_DIR": os.environ["EMBRL_JAX_COMPILATION_CACHE"]}
     if page in EXECUTION_BOUND:
-        env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace(QUICK_XLA_FLAGS, "").strip()
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "").replace(QUICK_XLA_FLAGS, "") + " " + OPTIMIZED_XLA_FLAGS).strip()
     try:
         done = subprocess.run(
             [sys.executable, "-c", RUNNER], input=json.dumps(blocks), cwd=ROOT, env=env,
