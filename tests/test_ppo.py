@@ -111,6 +111,56 @@ def test_value_loss_hand_computed():
     np.testing.assert_allclose(value_loss(new, old, target, math.inf), 0.5 * np.mean((new - target) ** 2), rtol=1e-6)
 
 
+def test_ppo_loss_composes_normalized_advantages_clipping_and_coefficients_as_numpy_does(x64):
+    # A fixed minibatch on which some ratios and some value changes are clipped: the total and every
+    # diagnostic against a float64 NumPy computation from the networks' outputs.
+    config = PPOConfig(hidden_sizes=(8,), clip_eps=0.2, value_clip_eps=0.3, vf_coef=0.7, ent_coef=0.05,
+                       action_bound_coef=0.4, init_log_std=-0.3)  # fmt: skip
+    params = ppo_init(jax.random.key(0), config, 3, 2).params
+    rng = np.random.default_rng(0)
+    m = 64
+    observations = rng.normal(size=(m, 3))
+    batch_mean, log_std = (np.asarray(x) for x in models.policy_net(params.policy).apply(params.policy,
+                                                                                          jnp.asarray(observations)))
+    actions = rng.normal(size=(m, 2))
+    std = np.exp(log_std)
+    log_probs = np.sum(-0.5 * ((actions - batch_mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi), -1)
+    old_log_probs = log_probs + rng.normal(0, 0.4, size=m)  # ratios e^{+-0.4}: many outside [0.8, 1.2]
+    values = np.asarray(models.value_net(params.value).apply(params.value, jnp.asarray(observations)))
+    old_values = values + rng.normal(0, 0.5, size=m)
+    advantages = 3.0 + 2.0 * rng.normal(size=m)  # far from standardized
+    returns = old_values + rng.normal(0, 1, size=m)
+    batch = ppo.UpdateBatch(*(jnp.asarray(x) for x in (observations, actions, old_log_probs, old_values,
+                                                        advantages, returns)))  # fmt: skip
+    # A box narrower than the spread of the fresh policy's means, so that the bound term is not zero.
+    low, high = np.quantile(batch_mean, 0.3, axis=0), np.quantile(batch_mean, 0.7, axis=0)
+    total, info = ppo.ppo_loss(params, batch, config, (jnp.asarray(low), jnp.asarray(high)))
+
+    ratio = np.exp(log_probs - old_log_probs)
+    norm = (advantages - advantages.mean()) / advantages.std()
+    pg = -np.mean(np.minimum(ratio * norm, np.clip(ratio, 0.8, 1.2) * norm))
+    clipped_values = old_values + np.clip(values - old_values, -0.3, 0.3)
+    vl = 0.5 * np.mean(np.maximum((values - returns) ** 2, (clipped_values - returns) ** 2))
+    entropy = np.sum(np.log(std) + 0.5 * np.log(2 * np.pi * np.e))
+    excess = (np.maximum(batch_mean - high, 0) + np.maximum(low - batch_mean, 0)) / ((high - low) / 2)
+    bound = np.mean(np.sum(excess**2, -1))
+    assert bound > 0
+    np.testing.assert_allclose(info.policy_loss, pg, rtol=1e-6)
+    np.testing.assert_allclose(info.value_loss, vl, rtol=1e-9)
+    np.testing.assert_allclose(info.entropy, entropy, rtol=1e-9)
+    np.testing.assert_allclose(info.bound_loss, bound, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(total, pg + 0.7 * vl - 0.05 * entropy + 0.4 * bound, rtol=1e-6)
+    np.testing.assert_allclose(info.approx_kl, np.mean(ratio - 1 - np.log(ratio)), rtol=1e-9)
+    np.testing.assert_allclose(info.clip_fraction, np.mean(np.abs(ratio - 1) > 0.2), rtol=1e-9)
+    assert 0.2 < float(info.clip_fraction) < 0.8  # the batch has clipped and unclipped ratios
+    assert np.any(np.abs(values - old_values) > 0.3) and np.any(np.abs(values - old_values) < 0.3)
+    # Without normalization the raw advantages enter the surrogate.
+    raw = dataclasses.replace(config, normalize_advantages=False)
+    _, info_raw = ppo.ppo_loss(params, batch, raw, (jnp.asarray(low), jnp.asarray(high)))
+    pg_raw = -np.mean(np.minimum(ratio * advantages, np.clip(ratio, 0.8, 1.2) * advantages))
+    np.testing.assert_allclose(info_raw.policy_loss, pg_raw, rtol=1e-6)
+
+
 def test_action_bound_loss_matches_numpy():
     rng = np.random.default_rng(0)
     mean = rng.normal(0.0, 3.0, (7, 2))
