@@ -43,6 +43,31 @@ class Metrics(NamedTuple):
     eval_saturation: jax.Array = np.float32(np.nan)
     # mean diagonal of the learned transition noise Q_phi after the outer step (NaN where there is none)
     noise_variance: jax.Array = np.float32(np.nan)
+    # DreamerV3's loss terms, means over the outer step's updates (NaN for the other methods and for an
+    # outer step without updates; embrl_jax.dreamer.agent.LossInfo): the world model's reconstruction,
+    # reward, continuation, dynamics and representation terms (unscaled) and the actor's entropy on
+    # imagined states. (Not the critic's loss: reporting it changes how XLA fuses the critic's gradient,
+    # and with it the last bits of every DreamerV3 run; it comes with DreamerV3's next rerun.)
+    wm_rec: jax.Array = np.float32(np.nan)
+    wm_reward: jax.Array = np.float32(np.nan)
+    wm_continue: jax.Array = np.float32(np.nan)
+    wm_dyn: jax.Array = np.float32(np.nan)
+    wm_rep: jax.Array = np.float32(np.nan)
+    policy_entropy: jax.Array = np.float32(np.nan)
+
+
+# The fields only DreamerV3's loop fills (NaN for every other method).
+DREAMER_FIELDS = ("wm_rec", "wm_reward", "wm_continue", "wm_dyn", "wm_rep", "policy_entropy")
+
+
+def action_diagnostics(env, actions: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(mean |a|, fraction of action entries at a bound)`` of applied (clipped) actions ``(..., A)`` on ``env``."""
+    shape = actions.shape
+    low = jnp.broadcast_to(jnp.asarray(env.action_low, actions.dtype), shape)
+    high = jnp.broadcast_to(jnp.asarray(env.action_high, actions.dtype), shape)
+    tol = 1e-6 * jnp.maximum(high - low, 1.0)
+    at_bound = (actions <= low + tol) | (actions >= high - tol)
+    return jnp.mean(jnp.abs(actions)), jnp.mean(at_bound.astype(actions.dtype))
 
 
 def one_step_error(

@@ -35,7 +35,7 @@ from embrl_jax.config import EXECUTION_FILTERS, POLICY_UPDATES, PRIOR_STEPS, Tra
 from embrl_jax.em import keep_finite
 from embrl_jax.learners import TRAINERS, ModelLearner, make_learner
 from embrl_jax.learners.base import LearnInfo
-from embrl_jax.metrics import Metrics
+from embrl_jax.metrics import Metrics, action_diagnostics
 from embrl_jax.rollout import Execution, explore, run_policy
 from embrl_jax.task import TaskTrajectory
 
@@ -96,16 +96,6 @@ def heldout_reward_error(env, learner: ModelLearner, model, evals: Execution) ->
     reward = jax.vmap(jax.vmap(learner.reward(model)))
     predicted = reward(evals.states[:, :-1], evals.actions, evals.states[:, 1:])
     return jnp.mean((predicted - evals.rewards) ** 2)
-
-
-def action_diagnostics(env, evals: Execution) -> tuple[jax.Array, jax.Array]:
-    """``(mean |a|, fraction of action entries at a bound)`` of the applied (clipped) actions of ``evals``."""
-    shape = evals.actions.shape
-    low = jnp.broadcast_to(jnp.asarray(env.action_low, evals.actions.dtype), shape)
-    high = jnp.broadcast_to(jnp.asarray(env.action_high, evals.actions.dtype), shape)
-    tol = 1e-6 * jnp.maximum(high - low, 1.0)
-    at_bound = (evals.actions <= low + tol) | (evals.actions >= high - tol)
-    return jnp.mean(jnp.abs(evals.actions)), jnp.mean(at_bound.astype(evals.actions.dtype))
 
 
 class Learned(NamedTuple):
@@ -239,7 +229,7 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
         model_state, policy_state, infos, ppo_info, _ = learn_and_optimize(key_model, key_ppo, learner, config, state, buf)
         new_state = TrainState(model_state, policy_state, buf, key, state.outer_step + 1)
         evals = episodes(key_eval, new_state, config.eval_episodes, None)
-        abs_action, saturation = action_diagnostics(env, evals)
+        abs_action, saturation = action_diagnostics(env, evals.actions)
         metrics = Metrics(
             env_steps=(new_state.outer_step * config.trajectories_per_step * horizon).astype(jnp.int32),
             eval_return=jnp.mean(jnp.sum(evals.rewards, axis=-1)),

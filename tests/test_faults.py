@@ -16,6 +16,7 @@ import pytest
 
 import envs
 from embrl_jax import em, metrics, sample_trajectory
+from embrl_jax.metrics import DREAMER_FIELDS
 from embrl_jax.config import TRAIN_EM
 from embrl_jax.learners import regression
 from tests.compiling import optimized_jit
@@ -145,7 +146,7 @@ def test_gate_keeps_p_embrl_learning_through_glitches():
     # ungated clean model is worse, 0.2460, and the gate improves it by 12% (gated
     # 0.2171), outside the two-sided 10% bound: the gate changes how this untrained
     # model learns (see the gated counts below), which the decay had masked. Measured at XLA's default
-    # level, as the test compiles (jax 0.10.2): clean 0.2120 without the gate; with
+    # level, as the test compiled then (jax 0.10.2): clean 0.2120 without the gate; with
     # it, clean 0.2096 (-1.1%) and glitched 0.2158. (At the quick level, jax 0.10.2:
     # clean 0.2306, gated 0.2145 (-7%); an earlier jax: 0.2164, 0.2149 (-0.7%), so
     # the clean change is sensitive to rounding. With EMConfig(estimator="pf"), every
@@ -161,7 +162,10 @@ def test_gate_keeps_p_embrl_learning_through_glitches():
     # which trusts the cloud's spread (``embrl_jax/filters/particle/filter.py``), gates
     # most clean readings of the untrained model: 569 of the 808 in the first
     # step's last E-step, 160 in the fifth (the EKF's gate: 31, then 2). The
-    # learned model is no worse for it on this batch, which is what is asserted.
+    # learned model is no worse for it on this batch, which is what is asserted. As the test
+    # compiles now (optimized_jit's level, tests/compiling.py; jax 0.10.2, TRAIN_EM with its noise
+    # search): clean 0.2371 without the gate; with it, clean 0.2054 (-13.4%) and glitched 0.2054, the
+    # gate taking 616-622 of the 808 readings in each of the five steps' last E-steps.
     clean, glitched = _glitched_cartpole()
     plain = dataclasses.replace(TRAIN_EM, weight_decay=3.0)
     ((clean_plain, _),) = _held_out_errors(plain, [clean], optimized_jit)
@@ -279,6 +283,9 @@ def test_a_run_with_glitched_episodes_finishes_finite(outlier_threshold):
     for name in Metrics._fields:
         if name == "heldout_reward_error":  # undefined (NaN) where the reward is known, as on pendulum
             assert np.all(np.isnan(np.asarray(metrics.heldout_reward_error)))
+            continue
+        if name in DREAMER_FIELDS:  # DreamerV3's loss terms: NaN for every other method
+            assert np.all(np.isnan(np.asarray(getattr(metrics, name)))), name
             continue
         assert np.all(np.isfinite(np.asarray(getattr(metrics, name)))), name
     assert metrics.num_gated.shape == (3,) and metrics.num_dropped.shape == (3,)

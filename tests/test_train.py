@@ -8,6 +8,7 @@ import pytest
 
 import envs
 from embrl_jax.learners import make_learner
+from embrl_jax.metrics import DREAMER_FIELDS
 from embrl_jax.train import Metrics, make_train, make_trainer
 from envs.landmark_nav import LandmarkNav
 from tests.configs import TINY
@@ -49,8 +50,9 @@ def test_one_compilation_and_determinism(p_embrl):
     np.testing.assert_array_equal(np.asarray(metrics.env_steps), [20, 40])
     for name in Metrics._fields:
         value = np.asarray(getattr(metrics, name))
-        # pendulum's reward is known: no learned reward, so no reward error
-        assert np.all(np.isnan(value) if name == "heldout_reward_error" else np.isfinite(value)), name
+        # pendulum's reward is known: no learned reward, so no reward error; the losses only DreamerV3 has
+        undefined = name == "heldout_reward_error" or name in DREAMER_FIELDS
+        assert np.all(np.isnan(value) if undefined else np.isfinite(value)), name
     log_std = np.asarray(state.policy.params.policy["params"]["log_std"])
     np.testing.assert_allclose(metrics.action_std[-1], np.mean(np.exp(log_std)), rtol=1e-6)
     assert np.all((0 <= metrics.eval_saturation) & (metrics.eval_saturation <= 1))
@@ -63,7 +65,8 @@ def test_heldout_diagnostics_match_numpy():
     # fraction of action entries at a bound.
     from embrl_jax import models
     from embrl_jax.rollout import Execution
-    from embrl_jax.train import action_diagnostics, heldout_reward_error
+    from embrl_jax.metrics import action_diagnostics
+    from embrl_jax.train import heldout_reward_error
 
     env = envs.make("lidar_nav", horizon=5)
     learner = make_learner(env, dataclasses.replace(TINY, method="tsr"))
@@ -77,7 +80,7 @@ def test_heldout_diagnostics_match_numpy():
     predicted = np.array([[reward(states[b, t], actions[b, t], states[b, t + 1]) for t in range(5)] for b in range(2)])
     np.testing.assert_allclose(heldout_reward_error(env, learner, model, evals), np.mean((predicted - rewards) ** 2),
                                rtol=1e-5)
-    abs_action, saturation = action_diagnostics(env, evals)
+    abs_action, saturation = action_diagnostics(env, evals.actions)
     np.testing.assert_allclose(abs_action, np.mean(np.abs(actions)), rtol=1e-6)
     np.testing.assert_allclose(saturation, np.mean(np.abs(actions) == 1.0), rtol=1e-6)
     assert 0.2 < float(saturation) < 0.8  # the case has both saturated and free entries

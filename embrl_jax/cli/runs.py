@@ -301,7 +301,11 @@ def _metrics_text(path: str) -> str:
 
 # Columns added after run folders were first written: a file without them reads with those cells empty
 # (and a resumed run rewrites it with the current header, see truncate_metrics).
-LATER_COLUMNS = ("num_dropped", "num_gated", "noise_variance")
+# (The last six are metrics.DREAMER_FIELDS, written out so that this module does not import jax.)
+LATER_COLUMNS = (
+    "num_dropped", "num_gated", "noise_variance",
+    "wm_rec", "wm_reward", "wm_continue", "wm_dyn", "wm_rep", "policy_entropy",
+)
 
 
 def read_metrics(path: str) -> list[dict]:

@@ -45,7 +45,9 @@ from embrl_jax.dreamer.trainer import (
     actor_policy,
     rssm_filter,
     run_episode,
+    sample_episodes,
     sample_steps,
+    sampler,
 )
 
 __all__ = [
@@ -72,7 +74,9 @@ __all__ = [
     "actor_policy",
     "rssm_filter",
     "run_episode",
+    "sample_episodes",
     "sample_steps",
+    "sampler",
     "steps_from_episodes",
     "symexp",
     "symexp_bins",

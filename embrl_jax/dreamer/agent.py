@@ -55,6 +55,7 @@ class LossInfo(NamedTuple):
     repval: jax.Array
     imagined_return: jax.Array  # mean lambda-return R_0 from the imagination starts
     entropy: jax.Array  # mean policy entropy on imagined states
+    policy_std: jax.Array  # the policy's mean standard deviation on imagined states
 
 
 class AgentState(NamedTuple):
@@ -312,6 +313,7 @@ def loss_fn(
         repval=repval.mean(),
         imagined_return=ret[:, 0].mean(),
         entropy=entropy.mean(),
+        policy_std=std[:, :-1].mean(),
     )
     return loss, (retnorm, info)
 

@@ -45,6 +45,7 @@ _NONNEGATIVE_FLOATS = (
 )
 _UNIT_INTERVAL = ("unimix", "beta1", "beta2")  # [0, 1)
 _RATES = ("lam", "slow_rate", "retnorm_rate")  # (0, 1]
+REPLAYS = ("chunks", "episodes")  # how replayed sequences are cut (DreamerConfig.replay)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,11 +84,18 @@ class DreamerConfig:
       (``256 / (16 * 32)``); a sample-efficiency choice bounded by CPU time.
     * ``buffer_capacity 1000`` episodes (5e6 steps): everything our runs
       collect fits.
-    * replay: sequences of ``batch_length`` steps start at a uniformly random
-      step of a uniformly random episode and run on into the next stored
-      episode (whose ``is_first`` resets the state); each sequence starts
-      from the zero state, flagged ``is_first``, instead of the official
-      ``replay_context`` latents stored with the data.
+    * ``replay "chunks"``: sequences of ``batch_length`` steps start at a
+      uniformly random step of a uniformly random episode and run on into
+      the next stored episode (whose ``is_first`` resets the state); each
+      sequence starts from the zero state, flagged ``is_first`` (as v1 does),
+      instead of the 2024 release's ``replay_context`` latents stored with
+      the data. On 50- to 100-step episodes most of these forced starts fall
+      mid-episode, so the model learns resets from states no episode starts
+      in. ``replay "episodes"`` (our option, not yet measured on the
+      benchmark tasks) replays whole episodes from their true start instead:
+      ``is_first`` only at step 0, ``max(1, round(batch_size * batch_length
+      / (T + 1)))`` episodes per update, about the steps of a chunk batch,
+      and the same number of updates.
     * evaluation uses the policy's mean action (the issue asks for a
       deterministic policy); the official agent samples in evaluation too.
     * ``trajectories_per_step`` episodes are collected per outer step, side
@@ -107,6 +115,8 @@ class DreamerConfig:
       eval_episodes: deterministic evaluation episodes per outer step.
       buffer_capacity: episodes kept in replay (oldest overwritten).
       batch_size, batch_length: replayed sequences per update and their length.
+      replay: ``"chunks"`` (sequences of ``batch_length`` steps from random
+        steps) or ``"episodes"`` (whole episodes from their start; see above).
       train_ratio: replayed steps per environment step; an outer step makes
         ``floor`` of the accumulated ``env_steps * train_ratio / (batch_size *
         batch_length)`` minus the updates already made.
@@ -136,6 +146,7 @@ class DreamerConfig:
     buffer_capacity: int = 1000
     batch_size: int = 16
     batch_length: int = 32
+    replay: str = "chunks"
     train_ratio: float = 256.0
     # Networks.
     deter: int = 256
@@ -205,6 +216,8 @@ class DreamerConfig:
                 value = getattr(self, name)
                 if isinstance(value, bool) or not isinstance(value, (int, float)) or not ok(value):
                     raise ValueError(f"DreamerConfig.{name} must be a number {what}, got {value!r}")
+        if self.replay not in REPLAYS:
+            raise ValueError(f"DreamerConfig.replay must be one of {REPLAYS}, got {self.replay!r}")
         if self.batch_length < 2:
             raise ValueError(f"DreamerConfig.batch_length must be >= 2, got {self.batch_length}")
         if self.horizon <= 1:

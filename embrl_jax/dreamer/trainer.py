@@ -23,7 +23,15 @@ negative ELBO), averaged over the outer step's updates (NaN without
 updates); ``accept_rate`` 1.0 (every update is applied); ``ppo_return`` the
 mean imagined lambda-return ``R_0`` from the posterior states of the
 replayed batches (value-bootstrapped after 15 imagined steps), averaged over
-the updates.
+the updates; ``wm_rec``, ``wm_reward``, ``wm_continue``, ``wm_dyn``,
+``wm_rep``, ``policy_entropy`` and ``action_std`` the world model's loss
+terms and the policy's entropy and std on imagined states
+(``agent.LossInfo``), averaged over the updates (NaN without updates); ``eval_abs_action`` and
+``eval_saturation`` of the evaluation episodes' actions.
+
+Replay (``DreamerConfig.replay``): ``sample_steps`` cuts ``batch_length``-step
+chunks from random steps (v1's forced ``is_first``), ``sample_episodes``
+replays whole episodes from their true start.
 """
 
 from __future__ import annotations
@@ -40,7 +48,7 @@ from embrl_jax.dreamer import agent as dreamer_agent
 from embrl_jax.dreamer import networks as nets
 from embrl_jax.dreamer.config import DreamerConfig
 from embrl_jax.filters.online import OnlineFilter
-from embrl_jax.metrics import Metrics
+from embrl_jax.metrics import Metrics, action_diagnostics
 from embrl_jax.rollout import run_policy
 from embrl_jax.task import check_task, obs_shape
 
@@ -78,6 +86,12 @@ def _to_unit(action: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
     return 2.0 * (action - low) / (high - low) - 1.0
 
 
+def _from_unit(action: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
+    """The networks' actions ``(..., A)`` in ``[-1, 1]`` on the environment's scale ``[low, high]``."""
+    low, high = jnp.broadcast_to(low, action.shape), jnp.broadcast_to(high, action.shape)
+    return low + 0.5 * (action + 1.0) * (high - low)
+
+
 def rssm_filter(params: nets.Params, env: Any, config: DreamerConfig) -> OnlineFilter:
     """The world model's posterior as an ``OnlineFilter``: the RSSM state after each observation.
 
@@ -110,7 +124,7 @@ def actor_policy(params: nets.Params, env: Any, config: DreamerConfig, stochasti
         del t
         mean, std = nets.policy_dist(params, features, config)
         action = mean + std * jax.random.normal(key, mean.shape, mean.dtype) if stochastic else mean
-        return low + 0.5 * (jnp.clip(action, -1.0, 1.0) + 1.0) * (high - low)
+        return _from_unit(jnp.clip(action, -1.0, 1.0), low, high)
 
     return policy_fn
 
@@ -178,14 +192,41 @@ def sample_steps(
     )
 
 
+def sample_episodes(key: jax.Array, buffer: replay.ReplayBuffer, count: int) -> dreamer_agent.Steps:
+    """Draws ``count`` whole stored episodes (uniformly, with replacement) as sequences from their start.
+
+    ``agent.steps_from_episodes``: ``is_first`` only at step 0, ``is_last``
+    at step ``T``, the action and reward before each step (zero at step 0).
+
+    Returns:
+      ``Steps`` with leaves ``(count, T + 1, ...)``.
+    """
+    data: Episode = buffer.data
+    index = jax.random.randint(key, (count,), 0, jnp.maximum(buffer.size, 1))
+    return dreamer_agent.steps_from_episodes(data.observations[index], data.actions[index], data.rewards[index])
+
+
+def sampler(config: DreamerConfig, horizon: int) -> Callable[[jax.Array, replay.ReplayBuffer], dreamer_agent.Steps]:
+    """``sample(key, buffer) -> Steps``: the replayed batch of one update, as ``config.replay`` cuts it.
+
+    ``"chunks"``: ``sample_steps`` of ``batch_size`` sequences of
+    ``batch_length`` steps; ``"episodes"``: ``sample_episodes`` of
+    ``max(1, round(batch_size * batch_length / (horizon + 1)))`` episodes.
+    """
+    if config.replay == "episodes":
+        count = max(1, round(config.batch_size * config.batch_length / (horizon + 1)))
+        return lambda key, buffer: sample_episodes(key, buffer, count)
+    return lambda key, buffer: sample_steps(key, buffer, config.batch_size, config.batch_length)
+
+
 def updates_bound(env_steps_per_outer_step: int, config: DreamerConfig) -> int:
     """The most updates one outer step can make: ``ceil(env steps * train_ratio / (B L))``."""
     rate = env_steps_per_outer_step * config.train_ratio / (config.batch_size * config.batch_length)
     return max(1, math.ceil(rate - 1e-9))
 
 
-def _scheduled_updates(key, agent, buffer, count: jax.Array, max_updates: int, config: DreamerConfig):
-    """``count`` updates on replayed sequences, as a scan of ``max_updates`` (static) with the rest skipped.
+def _scheduled_updates(key, agent, buffer, count: jax.Array, max_updates: int, config: DreamerConfig, sample):
+    """``count`` updates on batches from ``sample``, as a scan of ``max_updates`` (static) with the rest skipped.
 
     Returns:
       ``(agent, infos)``; the skipped updates' infos are NaN.
@@ -197,7 +238,7 @@ def _scheduled_updates(key, agent, buffer, count: jax.Array, max_updates: int, c
         key_sample, key_loss = jax.random.split(key_j)
 
         def _do(agent):
-            steps = sample_steps(key_sample, buffer, config.batch_size, config.batch_length)
+            steps = sample(key_sample, buffer)
             return dreamer_agent.update(key_loss, agent, steps, config)
 
         info_shape = jax.eval_shape(_do, agent)[1]
@@ -209,6 +250,37 @@ def _scheduled_updates(key, agent, buffer, count: jax.Array, max_updates: int, c
 
     inputs = (jax.random.split(key, max_updates), jnp.arange(max_updates))
     return jax.lax.scan(_update, agent, inputs)
+
+
+def _outer_step_metrics(env, env_steps, infos: dreamer_agent.LossInfo, count, max_updates: int, evals) -> Metrics:
+    """One outer step's ``Metrics`` from its ``count`` updates' infos and its evaluation ``Episode``."""
+    done = jnp.arange(max_updates) < count
+
+    def _mean(x):
+        return jnp.where(count > 0, jnp.sum(jnp.where(done, x, 0.0)) / jnp.maximum(count, 1), jnp.nan)
+
+    returns = evals.rewards.sum(-1)
+    nan = jnp.full((), jnp.nan, returns.dtype)
+    low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
+    abs_action, saturation = action_diagnostics(env, _from_unit(evals.actions, low, high))
+    return Metrics(
+        env_steps=env_steps,
+        eval_return=returns.mean(),
+        model_error=nan,
+        estimation_error=nan,
+        elbo=-_mean(infos.world_model_loss),
+        accept_rate=jnp.where(count > 0, jnp.ones((), returns.dtype), nan),
+        ppo_return=_mean(infos.imagined_return),
+        action_std=_mean(infos.policy_std),
+        eval_abs_action=abs_action,
+        eval_saturation=saturation,
+        wm_rec=_mean(infos.rec),
+        wm_reward=_mean(infos.rew),
+        wm_continue=_mean(infos.con),
+        wm_dyn=_mean(infos.dyn),
+        wm_rep=_mean(infos.rep),
+        policy_entropy=_mean(infos.entropy),
+    )
 
 
 def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
@@ -250,6 +322,7 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
     env_steps_per_outer_step = config.trajectories_per_step * horizon
     max_updates = updates_bound(env_steps_per_outer_step, config)
     updates_per_env_step = config.train_ratio / (config.batch_size * config.batch_length)
+    sample = sampler(config, horizon)
 
     def init(key: jax.Array) -> DreamerState:
         key_agent, key_state = jax.random.split(key)
@@ -264,10 +337,12 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
         zero = jnp.zeros((), jnp.int32)
         return DreamerState(agent, buffer, key_state, zero, zero, zero)
 
-    def evaluate(key: jax.Array, state: DreamerState, num_episodes: int) -> tuple[jax.Array, jax.Array]:
+    def _evaluation(key: jax.Array, state: DreamerState, num_episodes: int) -> Episode:
         keys = jax.random.split(key, int(num_episodes))
-        episodes, _ = jax.vmap(lambda k: run_episode(k, state.agent.params, env, config, False))(keys)
-        returns = episodes.rewards.sum(-1)
+        return jax.vmap(lambda k: run_episode(k, state.agent.params, env, config, False))(keys)[0]
+
+    def evaluate(key: jax.Array, state: DreamerState, num_episodes: int) -> tuple[jax.Array, jax.Array]:
+        returns = _evaluation(key, state, num_episodes).rewards.sum(-1)
         return returns, jnp.full((), jnp.nan, returns.dtype)
 
     def _outer_step(state: DreamerState, _) -> tuple[DreamerState, Metrics]:
@@ -280,24 +355,10 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
         due = jnp.floor(env_steps.astype(jnp.float32) * updates_per_env_step + 1e-4).astype(jnp.int32)
         count = jnp.clip(due - state.updates, 0, max_updates)
 
-        agent, infos = _scheduled_updates(key_update, state.agent, buffer, count, max_updates, config)
-        done = jnp.arange(max_updates) < count
-
-        def _mean(x):
-            return jnp.where(count > 0, jnp.sum(jnp.where(done, x, 0.0)) / jnp.maximum(count, 1), jnp.nan)
-
+        agent, infos = _scheduled_updates(key_update, state.agent, buffer, count, max_updates, config, sample)
         new_state = DreamerState(agent, buffer, key, env_steps, state.updates + count, state.outer_step + 1)
-        returns, estimation_error = evaluate(key_eval, new_state, config.eval_episodes)
-        nan = jnp.full((), jnp.nan, returns.dtype)
-        metrics = Metrics(
-            env_steps=env_steps,
-            eval_return=returns.mean(),
-            model_error=nan,
-            estimation_error=estimation_error,
-            elbo=-_mean(infos.world_model_loss),
-            accept_rate=jnp.where(count > 0, jnp.ones((), returns.dtype), nan),
-            ppo_return=_mean(infos.imagined_return),
-        )
+        evals = _evaluation(key_eval, new_state, config.eval_episodes)
+        metrics = _outer_step_metrics(env, env_steps, infos, count, max_updates, evals)
         return new_state, metrics
 
     def chunk(state: DreamerState, num_outer_steps: int) -> tuple[DreamerState, Metrics]:

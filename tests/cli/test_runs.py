@@ -126,6 +126,9 @@ def test_a_metrics_file_without_the_fault_columns_reads_and_resumes(tmp_path):
     # A run folder written before num_dropped/num_gated existed: its rows read with
     # those cells empty, and truncating it (what a resume does) rewrites the header,
     # so the rows a resumed run appends match it.
+    from embrl_jax.metrics import DREAMER_FIELDS
+
+    assert set(DREAMER_FIELDS) <= set(runs.LATER_COLUMNS)  # run folders from before DreamerV3's losses read too
     path = str(tmp_path / "metrics.csv")
     old = [c for c in runs.metric_columns() if c not in runs.LATER_COLUMNS]
     with open(path, "w") as f:

@@ -9,7 +9,8 @@ import pytest
 
 import envs
 from embrl_jax import buffer as replay
-from embrl_jax.dreamer import DreamerConfig, Episode, make_dreamer_trainer, sample_steps, tiny_config
+from embrl_jax.dreamer import DreamerConfig, Episode, make_dreamer_trainer, sample_steps, sampler, tiny_config
+from embrl_jax.metrics import DREAMER_FIELDS
 from embrl_jax.train import Metrics, TrainConfig, make_trainer
 
 _HORIZON = 10
@@ -50,6 +51,27 @@ def test_vmapped_train_runs_on_two_seeds(trained):
     # The train ratio: floor(20 env steps * 8 / (4 * 8)) = 5 updates.
     np.testing.assert_array_equal(state.updates, [5, 5])
     np.testing.assert_array_equal(state.buffer.size, [2, 2])
+
+
+def test_losses_and_the_policy_are_in_the_metrics(trained):
+    config, _, state, metrics = trained
+    # Outer step 1 (10 env steps) makes floor(10 * 8 / 32) = 2 updates, step 2 three more: every outer
+    # step has updates, so every loss term is a finite mean.
+    for name in DREAMER_FIELDS:
+        assert np.all(np.isfinite(getattr(metrics, name))), name
+    # The KL terms are clipped from below at the free nats; squared errors and cross-entropies are >= 0.
+    assert np.all(metrics.wm_dyn >= config.dreamer.free_nats - 1e-6)
+    assert np.all(metrics.wm_rep >= config.dreamer.free_nats - 1e-6)
+    assert np.all(metrics.wm_rec >= 0) and np.all(metrics.wm_reward >= 0)
+    # The policy's std is 0.9 sigmoid(.) + 0.1 (min_std 0.1, max_std 1); pendulum's box is [-1, 1].
+    assert np.all((metrics.action_std > config.dreamer.min_std) & (metrics.action_std < config.dreamer.max_std))
+    assert np.all((0 <= metrics.eval_abs_action) & (metrics.eval_abs_action <= 1))
+    assert np.all((0 <= metrics.eval_saturation) & (metrics.eval_saturation <= 1))
+    # The world-model loss is the scaled sum of its terms (free-nats clipping is inside dyn and rep).
+    c = config.dreamer
+    total = (c.scale_rec * metrics.wm_rec + c.scale_rew * metrics.wm_reward + c.scale_con * metrics.wm_continue
+             + c.scale_dyn * metrics.wm_dyn + c.scale_rep * metrics.wm_rep)
+    np.testing.assert_allclose(-metrics.elbo, total, rtol=1e-4)
 
 
 def test_state_is_a_pytree_of_arrays(trained):
@@ -113,16 +135,20 @@ def test_make_dreamer_trainer_rejects_non_vector_observations_and_bad_configs():
         make_dreamer_trainer(envs.make("pendulum"), {"deter": 8})
 
 
+def _numbered_episodes(horizon: int, num_episodes: int, capacity: int) -> replay.ReplayBuffer:
+    """A replay buffer of episodes whose observation (e, t) names each stored step; a_t = 10 e + t, r_t = 100 e + t."""
+    grid = np.stack(np.meshgrid(np.arange(num_episodes), np.arange(horizon + 1), indexing="ij"), -1)
+    actions = 10.0 * grid[:, 1:, :1] + grid[:, 1:, 1:2] - 1.0
+    rewards = 100.0 * grid[:, 1:, 0] + grid[:, 1:, 1] - 1.0
+    buffer = replay.buffer_init(
+        Episode(jnp.zeros((horizon + 1, 2)), jnp.zeros((horizon, 1)), jnp.zeros(horizon)), capacity=capacity
+    )
+    return replay.buffer_add(buffer, Episode(jnp.asarray(grid, float), jnp.asarray(actions), jnp.asarray(rewards)))
+
+
 def test_sample_steps_runs_on_into_the_next_episode_with_the_replay_layout():
     horizon, num_episodes, length = 3, 3, 7
-    # Observation (episode, position) identifies each stored step.
-    grid = np.stack(np.meshgrid(np.arange(num_episodes), np.arange(horizon + 1), indexing="ij"), -1)
-    actions = 10.0 * grid[:, 1:, :1] + grid[:, 1:, 1:2] - 1.0  # a_t = 10 e + t
-    rewards = 100.0 * grid[:, 1:, 0] + grid[:, 1:, 1] - 1.0  # r_t = 100 e + t
-    buffer = replay.buffer_init(
-        Episode(jnp.zeros((horizon + 1, 2)), jnp.zeros((horizon, 1)), jnp.zeros(horizon)), capacity=4
-    )
-    buffer = replay.buffer_add(buffer, Episode(jnp.asarray(grid, float), jnp.asarray(actions), jnp.asarray(rewards)))
+    buffer = _numbered_episodes(horizon, num_episodes, capacity=4)
     steps = jax.jit(sample_steps, static_argnums=(2, 3))(jax.random.PRNGKey(0), buffer, 16, length)
     episode = np.asarray(steps.observation[..., 0]).astype(int)
     position = np.asarray(steps.observation[..., 1]).astype(int)
@@ -137,3 +163,31 @@ def test_sample_steps_runs_on_into_the_next_episode_with_the_replay_layout():
     np.testing.assert_array_equal(steps.is_first, first)
     np.testing.assert_array_equal(steps.is_last, position == horizon)
     assert np.any(first[:, 1:]), "some sequence should cross an episode boundary"
+
+
+def test_episode_replay_starts_every_sequence_at_a_true_episode_start():
+    horizon, num_episodes = 3, 3
+    buffer = _numbered_episodes(horizon, num_episodes, capacity=5)
+    # batch_size * batch_length / (T + 1) = 6 * 6 / 4 = 9 whole episodes per update.
+    sample = sampler(tiny_config(replay="episodes", batch_size=6, batch_length=6), horizon)
+    steps = jax.jit(sample)(jax.random.PRNGKey(0), buffer)
+    assert steps.observation.shape == (9, horizon + 1, 2)
+    episode = np.asarray(steps.observation[..., 0]).astype(int)
+    position = np.asarray(steps.observation[..., 1]).astype(int)
+    # Each sequence is one stored episode (only filled slots), in order from its start.
+    assert np.all(episode == episode[:, :1]) and set(episode[:, 0]) <= set(range(num_episodes))
+    assert len(set(episode[:, 0])) > 1
+    np.testing.assert_array_equal(position, np.broadcast_to(np.arange(horizon + 1), position.shape))
+    np.testing.assert_array_equal(steps.is_first, position == 0)
+    np.testing.assert_array_equal(steps.is_last, position == horizon)
+    started = position > 0
+    np.testing.assert_array_equal(steps.prev_action[..., 0], np.where(started, 10 * episode + position - 1, 0))
+    np.testing.assert_array_equal(steps.reward, np.where(started, 100 * episode + position - 1, 0))
+    # The default cuts chunks of batch_length steps, forced is_first at each chunk's start.
+    chunks = jax.jit(sampler(tiny_config(batch_size=6, batch_length=6), horizon))(jax.random.PRNGKey(0), buffer)
+    assert chunks.observation.shape == (6, 6, 2) and np.all(chunks.is_first[:, 0])
+
+
+def test_config_names_the_replay_choices():
+    with pytest.raises(ValueError, match="replay must be one of"):
+        DreamerConfig(replay="stored-latents")
