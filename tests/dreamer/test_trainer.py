@@ -15,7 +15,8 @@ from embrl_jax.train import Metrics, TrainConfig, make_trainer
 
 _HORIZON = 10
 
-pytestmark = pytest.mark.slow  # the full suite runs it; the fast tier (-m 'not slow') does not
+# The trained loop's tests compile DreamerV3's loop (about 30 s): the full suite runs them, the fast tier
+# (-m 'not slow') does not; the config, sampling and error tests below run in both.
 
 
 # Through the method table, as `embrl train --method dreamerv3` runs it: the
@@ -33,6 +34,7 @@ def trained():
     return SHARED, trainer, state, metrics
 
 
+@pytest.mark.slow
 def test_vmapped_train_runs_on_two_seeds(trained):
     config, _, state, metrics = trained
     assert isinstance(metrics, Metrics)
@@ -53,6 +55,7 @@ def test_vmapped_train_runs_on_two_seeds(trained):
     np.testing.assert_array_equal(state.buffer.size, [2, 2])
 
 
+@pytest.mark.slow
 def test_losses_and_the_policy_are_in_the_metrics(trained):
     config, _, state, metrics = trained
     # Outer step 1 (10 env steps) makes floor(10 * 8 / 32) = 2 updates, step 2 three more: every outer
@@ -74,6 +77,7 @@ def test_losses_and_the_policy_are_in_the_metrics(trained):
     np.testing.assert_allclose(-metrics.elbo, total, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_state_is_a_pytree_of_arrays(trained):
     _, _, state, _ = trained
     leaves = jax.tree.leaves(state)
@@ -81,6 +85,7 @@ def test_state_is_a_pytree_of_arrays(trained):
     assert all(np.all(np.isfinite(leaf)) for leaf in leaves if np.issubdtype(leaf.dtype, np.floating))
 
 
+@pytest.mark.slow
 def test_evaluate_returns_one_return_per_episode(trained):
     _, trainer, state, _ = trained
     one = jax.tree.map(lambda x: x[0], state)
