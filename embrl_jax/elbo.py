@@ -28,6 +28,12 @@ sampled trajectories, or the paper's plug-in sum of marginal entropies) and
 ``weighted_particle_entropy`` (plug-in, weighted filter particles); see the
 section comment above them.
 
+Episodes that ended early: every function here takes an optional
+``transition_mask (T,)`` bool (``embrl_jax.ssm``); a step that did not
+happen adds no transition, observation or conditional-entropy term, so the
+ELBO of an episode that ended at ``s_k`` is the ELBO of its first ``k``
+steps.
+
 What an ELBO can be compared with. The Gaussian ELBO is exact arithmetic on
 its posterior: ELBOs of any two Gaussian posteriors of the same data compare,
 and at the exact smoother posterior of a linear-Gaussian model the ELBO is
@@ -42,6 +48,10 @@ depend on ``M``, ``T`` and ``D`` (``particle_entropy``): compare ELBOs made
 with them only at equal ``M``, ``T`` and ``D`` and the same estimator.
 ``Metrics.elbo`` is the batch mean over trajectories, so it also depends on
 the batch's trajectories.
+
+Length: about 510 lines: the Gaussian and the particle terms of one bound,
+which share the step masking and the Markov-chain entropy, and whose
+docstrings say what each estimate may be compared with.
 """
 
 from __future__ import annotations
@@ -58,9 +68,11 @@ from embrl_jax.filters.kalman import linearize
 from embrl_jax.filters.particle import particle_moments
 from embrl_jax.ssm import (
     GaussianSSM,
+    check_transition_mask,
     log_joint,
     log_observation_path,
     masked_observation_cov,
+    masked_observations,
     missing_log_norm,
     observation_mask,
 )
@@ -75,8 +87,24 @@ def _gaussian_expectation(residual, spread, chol):
     return -0.5 * (quad + linalg.chol_trace_solve(chol, spread) + linalg.chol_log_det(chol) + dim * _LOG_2PI)
 
 
+def _masked_sum(values: jax.Array, transition_mask: jax.Array | None) -> jax.Array:
+    """``sum_t values[t]`` over the steps that happened (all without a mask)."""
+    if transition_mask is None:
+        return jnp.sum(values)
+    return jnp.sum(jnp.where(transition_mask, values, jnp.zeros_like(values)))
+
+
+def _num_steps(num: int, transition_mask: jax.Array | None):
+    """The number of steps that happened: ``num`` without a mask."""
+    return num if transition_mask is None else jnp.sum(transition_mask)
+
+
 def gaussian_expected_log_joint(
-    ssm: GaussianSSM, posterior, observations: ArrayLike, actions: ArrayLike
+    ssm: GaussianSSM,
+    posterior,
+    observations: ArrayLike,
+    actions: ArrayLike,
+    transition_mask: ArrayLike | None = None,
 ) -> jax.Array:
     """Expected complete-data log-likelihood ``Q`` under a Gaussian posterior.
 
@@ -91,13 +119,16 @@ def gaussian_expected_log_joint(
         ``cross_covs (T, D, D)``.
       observations: ``(T+1, O)``; NaN entries are unobserved (marginalized).
       actions: ``(T, A)``.
+      transition_mask: optional ``(T,)`` bool, the steps that happened
+        (module docstring).
 
     Returns:
       ``()``.
     """
     means, covs, cross = posterior.means, posterior.covs, posterior.cross_covs
-    observations = jnp.asarray(observations, means.dtype)
     actions = jnp.asarray(actions)
+    transition_mask = check_transition_mask(transition_mask, actions.shape[0])
+    observations = masked_observations(jnp.asarray(observations, means.dtype), transition_mask)
 
     chol_0 = linalg.cholesky(ssm.init_cov)
     init = _gaussian_expectation(means[0] - ssm.init_mean, covs[0], chol_0)
@@ -121,29 +152,37 @@ def gaussian_expected_log_joint(
         return _gaussian_expectation((filled - pred) * mask, spread, chol_r) - missing_log_norm(mask)
 
     obs = jax.vmap(_obs)(means, covs, observations)
-    return init + jnp.sum(trans) + jnp.sum(obs)
+    return init + _masked_sum(trans, transition_mask) + jnp.sum(obs)
 
 
-def gaussian_entropy(posterior) -> jax.Array:
+def gaussian_entropy(posterior, transition_mask: ArrayLike | None = None) -> jax.Array:
     """Entropy of a Gaussian Markov-chain posterior (module docstring).
 
     Args:
       posterior: fields ``covs (T+1, D, D)`` and ``cross_covs (T, D, D)``
         with ``cross_covs[t] = Cov(s_{t+1}, s_t)``.
+      transition_mask: optional ``(T,)`` bool; a step that did not happen
+        adds no conditional entropy (its ``s_{t+1} = s_t``).
 
     Returns:
       ``()``.
     """
     covs, cross = posterior.covs, posterior.cross_covs
+    transition_mask = check_transition_mask(transition_mask, cross.shape[0])
     dim = covs.shape[-1]
     const = 0.5 * dim * (1.0 + _LOG_2PI)
     chol = linalg.cholesky(covs[:-1])
     whitened = linalg.solve_lower(chol, jnp.swapaxes(cross, -1, -2))  # L_t^{-1} C_t^T
     cond = covs[1:] - linalg.mm(jnp.swapaxes(whitened, -1, -2), whitened)
+    if transition_mask is None:
+        return const * covs.shape[0] + 0.5 * linalg.log_det(covs[0]) + 0.5 * jnp.sum(linalg.log_det(cond))
+    # A step that did not happen has a singular conditional covariance: select it out before the log-det.
+    eye = jnp.eye(dim, dtype=cond.dtype)
+    cond = jnp.where(transition_mask[:, None, None], cond, eye)
     return (
-        const * covs.shape[0]
+        const * (1 + jnp.sum(transition_mask))
         + 0.5 * linalg.log_det(covs[0])
-        + 0.5 * jnp.sum(linalg.log_det(cond))
+        + 0.5 * _masked_sum(linalg.log_det(cond), transition_mask)
     )
 
 
@@ -183,13 +222,13 @@ def _check_sample_log_weights(log_weights, num: int, name: str = "log_weights") 
     return log_weights
 
 
-def _log_prior_path(ssm: GaussianSSM, states, actions) -> jax.Array:
-    """``log p(s_0) + sum_t log p(s_{t+1} | s_t, a_t)`` for one trajectory ``(T+1, D)``."""
+def _log_prior_path(ssm: GaussianSSM, states, actions, transition_mask=None) -> jax.Array:
+    """``log p(s_0) + sum_t log p(s_{t+1} | s_t, a_t)`` for one trajectory ``(T+1, D)``, over the steps that happened."""
     chol_0 = linalg.cholesky(ssm.init_cov)
     chol_q = linalg.cholesky(ssm.transition_cov)
     init = linalg.mvn_log_prob(states[0], ssm.init_mean, chol_0)
     predicted = jax.vmap(ssm.transition_fn)(states[:-1], actions)
-    return init + jnp.sum(linalg.mvn_log_prob(states[1:], predicted, chol_q))
+    return init + _masked_sum(linalg.mvn_log_prob(states[1:], predicted, chol_q), transition_mask)
 
 
 def particle_observation_terms(
@@ -197,6 +236,7 @@ def particle_observation_terms(
     trajectories: ArrayLike,
     observations: ArrayLike,
     observation_log_prob=None,
+    transition_mask: ArrayLike | None = None,
 ) -> jax.Array:
     """Each path's observation term ``sum_t log p(o_t | s^m_t)``; ``(M,)``.
 
@@ -214,14 +254,17 @@ def particle_observation_terms(
       observation_log_prob: optional ``(state (D,), observation) -> ()``
         replacing the Gaussian observation density (a time step whose
         observation is all NaN contributes 0).
+      transition_mask: optional ``(T,)`` bool; ``o_{t+1}`` of a step that
+        did not happen contributes 0.
 
     Returns:
       ``(M,)``.
     """
     trajectories = _check_trajectories(trajectories)
     observations = jnp.asarray(observations)
+    transition_mask = check_transition_mask(transition_mask, trajectories.shape[1] - 1)
     if observation_log_prob is None:
-        observations = observations.astype(trajectories.dtype)
+        observations = masked_observations(observations.astype(trajectories.dtype), transition_mask)
         return jax.vmap(lambda states: log_observation_path(ssm, states, observations))(trajectories)
 
     def _obs(state, observation):
@@ -230,8 +273,14 @@ def particle_observation_terms(
             value = jnp.where(jnp.all(jnp.isnan(observation)), jnp.zeros_like(value), value)
         return value
 
+    def _path(states):
+        values = jax.vmap(_obs)(states, observations)
+        if transition_mask is None:
+            return jnp.sum(values)
+        return values[0] + _masked_sum(values[1:], transition_mask)
+
     # The density travels by closure: it is not a vmap argument.
-    return jax.vmap(lambda states: jnp.sum(jax.vmap(_obs)(states, observations)))(trajectories)
+    return jax.vmap(_path)(trajectories)
 
 
 def particle_expected_log_joint(
@@ -242,6 +291,7 @@ def particle_expected_log_joint(
     log_weights: ArrayLike | None = None,
     observation_log_prob=None,
     observation_terms: ArrayLike | None = None,
+    transition_mask: ArrayLike | None = None,
 ) -> jax.Array:
     """Monte Carlo ``Q``: ``sum_m w_m log p(s^m_{0:T}, o_{0:T} | a)`` (paper §VI-B).
 
@@ -264,7 +314,10 @@ def particle_expected_log_joint(
       observation_terms: optional ``(M,)`` precomputed
         ``particle_observation_terms`` of these trajectories and observations,
         used instead of evaluating the observation density again (then
-        ``observation_log_prob`` must be None).
+        ``observation_log_prob`` must be None; compute them with the same
+        ``transition_mask``).
+      transition_mask: optional ``(T,)`` bool, the steps that happened
+        (module docstring).
 
     Returns:
       ``()``.
@@ -275,6 +328,7 @@ def particle_expected_log_joint(
     """
     trajectories = _check_trajectories(trajectories)
     actions = jnp.asarray(actions)
+    transition_mask = check_transition_mask(transition_mask, actions.shape[0])
     if observation_terms is not None:
         if observation_log_prob is not None:
             raise ValueError("pass observation_terms or observation_log_prob, not both")
@@ -284,13 +338,16 @@ def particle_expected_log_joint(
                 f"observation_terms must have shape (M,) = ({trajectories.shape[0]},), got {observation_terms.shape}"
             )
     elif observation_log_prob is not None:
-        observation_terms = particle_observation_terms(ssm, trajectories, observations, observation_log_prob)
+        observation_terms = particle_observation_terms(
+            ssm, trajectories, observations, observation_log_prob, transition_mask
+        )
     if observation_terms is None:  # the Gaussian observation model, evaluated with the rest
         observations = jnp.asarray(observations, trajectories.dtype)
         # The model travels by closure: its callables are not vmap arguments.
-        values = jax.vmap(lambda states: log_joint(ssm, states, observations, actions))(trajectories)
+        values = jax.vmap(lambda states: log_joint(ssm, states, observations, actions, transition_mask))(trajectories)
     else:
-        values = jax.vmap(lambda states: _log_prior_path(ssm, states, actions))(trajectories) + observation_terms
+        prior = jax.vmap(lambda states: _log_prior_path(ssm, states, actions, transition_mask))(trajectories)
+        values = prior + observation_terms
     if log_weights is None:
         return jnp.mean(values)
     log_weights = _check_sample_log_weights(log_weights, trajectories.shape[0])
@@ -313,10 +370,13 @@ def _jittered(covs) -> jax.Array:
     return covs + jitter[..., None, None] * eye
 
 
-def _plug_in_entropy(covs) -> jax.Array:
-    """``1/2 sum_t log((2 pi e)^D |Sigma_t|)`` for ``covs (T+1, D, D)``."""
+def _plug_in_entropy(covs, transition_mask=None) -> jax.Array:
+    """``1/2 sum_t log((2 pi e)^D |Sigma_t|)`` for ``covs (T+1, D, D)``, over the states steps reached."""
     dim = covs.shape[-1]
-    return 0.5 * jnp.sum(dim * (1.0 + _LOG_2PI) + linalg.log_det(_jittered(covs)))
+    terms = dim * (1.0 + _LOG_2PI) + linalg.log_det(_jittered(covs))
+    if transition_mask is None:
+        return 0.5 * jnp.sum(terms)
+    return 0.5 * (terms[0] + _masked_sum(terms[1:], transition_mask))
 
 
 _ENTROPY_ESTIMATORS = ENTROPY_ESTIMATORS
@@ -346,7 +406,7 @@ def wishart_log_det_bias(dim: int, num_samples: int) -> float:
     return float(sum(digamma((num_samples - 1 - i) / 2.0) for i in range(dim)) + dim * math.log(2.0 / num_samples))
 
 
-def _markov_entropy(covs, cross, num_samples: int | None = None) -> jax.Array:
+def _markov_entropy(covs, cross, num_samples: int | None = None, transition_mask=None) -> jax.Array:
     """``H(s_0) + sum_t H(s_{t+1} | s_t)`` of the Gaussian Markov chain with these moments.
 
     The conditional covariance is the Schur complement ``Sigma_{t+1} -
@@ -360,16 +420,19 @@ def _markov_entropy(covs, cross, num_samples: int | None = None) -> jax.Array:
     whitened = linalg.solve_lower(chol, jnp.swapaxes(cross, -1, -2))  # L_t^{-1} C_t^T
     cond = linalg.symmetrize(covs[1:] - linalg.mm(jnp.swapaxes(whitened, -1, -2), whitened))
     const = 0.5 * dim * (1.0 + _LOG_2PI)
-    log_dets = linalg.log_det(_jittered(covs[:1]))[0] + jnp.sum(linalg.log_det(_jittered(cond)))
-    entropy = const * covs.shape[0] + 0.5 * log_dets
+    steps = _num_steps(cross.shape[0], transition_mask)
+    log_dets = linalg.log_det(_jittered(covs[:1]))[0] + _masked_sum(linalg.log_det(_jittered(cond)), transition_mask)
+    entropy = const * (1 + steps) + 0.5 * log_dets
     if num_samples is None or num_samples <= 2 * dim:
         return entropy
     # log|cond_t| = log|joint (s_{t+1}, s_t) sample covariance| - log|Sigma_t|, each Wishart.
     single, joint = wishart_log_det_bias(dim, num_samples), wishart_log_det_bias(2 * dim, num_samples)
-    return entropy - 0.5 * (single + cross.shape[0] * (joint - single))
+    return entropy - 0.5 * (single + steps * (joint - single))
 
 
-def particle_entropy(trajectories: ArrayLike, estimator: str = "markov") -> jax.Array:
+def particle_entropy(
+    trajectories: ArrayLike, estimator: str = "markov", transition_mask: ArrayLike | None = None
+) -> jax.Array:
     """Gaussian entropy estimate of sampled trajectories (paper §VI-B, and a Markov-chain fit).
 
     ``"markov"`` (default): the entropy of the Gaussian Markov chain fitted to
@@ -406,6 +469,8 @@ def particle_entropy(trajectories: ArrayLike, estimator: str = "markov") -> jax.
     Args:
       trajectories: ``(M, T+1, D)``.
       estimator: ``"markov"``, ``"markov-plugin"`` or ``"marginal"`` (static).
+      transition_mask: optional ``(T,)`` bool; the states and conditionals
+        of steps that did not happen are left out (module docstring).
 
     Returns:
       ``()``; very negative but finite for a collapsed sample (module comment).
@@ -413,13 +478,16 @@ def particle_entropy(trajectories: ArrayLike, estimator: str = "markov") -> jax.
     if estimator not in _ENTROPY_ESTIMATORS:
         raise ValueError(f"estimator must be one of {_ENTROPY_ESTIMATORS}, got {estimator!r}")
     trajectories = _check_trajectories(trajectories)
+    transition_mask = check_transition_mask(transition_mask, trajectories.shape[1] - 1)
     covs, cross = _sample_moments(trajectories)
     if estimator == "marginal":
-        return _plug_in_entropy(covs)
-    return _markov_entropy(covs, cross, trajectories.shape[0] if estimator == "markov" else None)
+        return _plug_in_entropy(covs, transition_mask)
+    return _markov_entropy(covs, cross, trajectories.shape[0] if estimator == "markov" else None, transition_mask)
 
 
-def weighted_particle_entropy(particles: ArrayLike, log_weights: ArrayLike) -> jax.Array:
+def weighted_particle_entropy(
+    particles: ArrayLike, log_weights: ArrayLike, transition_mask: ArrayLike | None = None
+) -> jax.Array:
     """Plug-in Gaussian entropy of weighted (filtered) particles (paper §VI-B).
 
     ``H = 1/2 sum_t log((2 pi e)^D |Sigma_t|)`` with ``mu_t = sum_i w^i_t
@@ -428,6 +496,8 @@ def weighted_particle_entropy(particles: ArrayLike, log_weights: ArrayLike) -> j
     Args:
       particles: ``(T+1, N, D)``.
       log_weights: ``(T+1, N)``, normalized or not (per time step).
+      transition_mask: optional ``(T,)`` bool; the states of steps that did
+        not happen are left out.
 
     Returns:
       ``()``.
@@ -440,5 +510,6 @@ def weighted_particle_entropy(particles: ArrayLike, log_weights: ArrayLike) -> j
         raise ValueError(
             f"log_weights must have shape {particles.shape[:2]} to match particles, got {log_weights.shape}"
         )
+    transition_mask = check_transition_mask(transition_mask, particles.shape[0] - 1)
     _, covs = particle_moments(particles, log_weights)
-    return _plug_in_entropy(covs)
+    return _plug_in_entropy(covs, transition_mask)

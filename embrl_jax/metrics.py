@@ -60,18 +60,50 @@ class Metrics(NamedTuple):
 DREAMER_FIELDS = ("wm_rec", "wm_reward", "wm_continue", "wm_dyn", "wm_rep", "policy_entropy")
 
 
-def action_diagnostics(env, actions: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``(mean |a|, fraction of action entries at a bound)`` of applied (clipped) actions ``(..., A)`` on ``env``."""
+def step_mean(values: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """Mean of ``values`` over the steps ``mask`` keeps (all without a mask).
+
+    ``mask`` has the leading axes of ``values`` (e.g. ``(B, T)`` for ``(B, T,
+    D)``): a step's every entry counts, or none does (NaN when none does).
+    """
+    if mask is None:
+        return jnp.mean(values)
+    mask = jnp.broadcast_to(mask.reshape(mask.shape + (1,) * (values.ndim - mask.ndim)), values.shape)
+    total = jnp.sum(jnp.where(mask, values, jnp.zeros_like(values)))
+    return total / jnp.sum(mask).astype(values.dtype)
+
+
+def reached(transition_mask: jax.Array | None) -> jax.Array | None:
+    """``(..., T+1)`` bool, the states an episode reached: ``s_0`` and each ``s_{t+1}`` whose step happened."""
+    if transition_mask is None:
+        return None
+    return jnp.concatenate([jnp.ones(transition_mask.shape[:-1] + (1,), bool), transition_mask], axis=-1)
+
+
+def action_diagnostics(env, actions: jax.Array, transition_mask: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """``(mean |a|, fraction of action entries at a bound)`` of applied (clipped) actions ``(..., A)`` on ``env``.
+
+    With ``transition_mask`` (``actions``' leading axes) only the steps that happened count.
+    """
     shape = actions.shape
     low = jnp.broadcast_to(jnp.asarray(env.action_low, actions.dtype), shape)
     high = jnp.broadcast_to(jnp.asarray(env.action_high, actions.dtype), shape)
     tol = 1e-6 * jnp.maximum(high - low, 1.0)
     at_bound = (actions <= low + tol) | (actions >= high - tol)
-    return jnp.mean(jnp.abs(actions)), jnp.mean(at_bound.astype(actions.dtype))
+    return step_mean(jnp.abs(actions), transition_mask), step_mean(at_bound.astype(actions.dtype), transition_mask)
+
+
+def transition_error(pred: jax.Array, target: jax.Array, transition_mask: jax.Array | None = None) -> jax.Array:
+    """Mean squared error of ``pred`` against ``target`` ``(B, T, D)`` over the steps that happened ``(B, T)``."""
+    return step_mean((pred - target) ** 2, transition_mask)
 
 
 def one_step_error(
-    dynamics: models.DynamicsParams, states: jax.Array, actions: jax.Array, true_next: jax.Array | None = None
+    dynamics: models.DynamicsParams,
+    states: jax.Array,
+    actions: jax.Array,
+    true_next: jax.Array | None = None,
+    transition_mask: jax.Array | None = None,
 ) -> jax.Array:
     """Mean squared one-step prediction error of the learned mean map on true states.
 
@@ -81,6 +113,8 @@ def one_step_error(
       actions: ``(B, T, A)``.
       true_next: optional ``(B, T, D)`` noise-free targets ``f(s_t, a_t)``
         (default: the observed ``s_{t+1}``, which includes transition noise).
+      transition_mask: optional ``(B, T)`` bool; steps that did not happen
+        (episodes that ended early) are left out.
 
     Returns:
       ``()``: mean over trajectories, steps and state dimensions.
@@ -88,4 +122,4 @@ def one_step_error(
     f = models.transition_fn(dynamics)
     pred = jax.vmap(jax.vmap(f))(states[:, :-1], actions)
     target = states[:, 1:] if true_next is None else true_next
-    return jnp.mean((pred - target) ** 2)
+    return transition_error(pred, target, transition_mask)

@@ -9,6 +9,13 @@ observation (OR, and memoryless controllers). Exploration during data
 collection adds Gaussian action noise (the paper's ``N(0, 0.2 I)``: a
 covariance, so a standard deviation of ``sqrt(0.2)``; see ``explore``);
 evaluation uses the deterministic policy.
+
+A task whose episodes end early (``task.ends_early``) ends them: once
+``terminal(s_{t+1})`` holds, the remaining steps are not simulated. The
+arrays keep their length ``T`` and the execution carries a
+``transition_mask`` (``embrl_jax.task``): after the end the state and the
+belief stay where they were, observations are NaN, actions and rewards 0,
+so an episode's return counts only the steps before it ended.
 """
 
 from __future__ import annotations
@@ -19,7 +26,8 @@ import jax
 import jax.numpy as jnp
 
 from embrl_jax.filters import online
-from embrl_jax.task import POMDP, TaskTrajectory, check_task
+from embrl_jax.ssm import where_step
+from embrl_jax.task import POMDP, TaskTrajectory, check_task, ends_early
 
 PolicyFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 """``policy_fn(key, x, t) -> action (A,)``: ``x`` is what the filter's
@@ -35,10 +43,11 @@ class Execution(NamedTuple):
     actions: jax.Array  # (T, A) applied (clipped) actions
     rewards: jax.Array  # (T,) true rewards r(s_t, a_t, s_{t+1})
     beliefs: jax.Array  # (T+1, X) the filter's summary after each observation (belief means, or observations)
+    transition_mask: jax.Array | None = None  # (T,) bool, the steps that happened (None: a task that never ends early)
 
     def trajectory(self) -> TaskTrajectory:
         """The episode without the beliefs."""
-        return TaskTrajectory(self.states, self.observations, self.actions, self.rewards)
+        return TaskTrajectory(self.states, self.observations, self.actions, self.rewards, self.transition_mask)
 
 
 class _Carry(NamedTuple):
@@ -46,6 +55,7 @@ class _Carry(NamedTuple):
 
     state: jax.Array  # (D,) s_t
     belief: object  # the filter's belief after o_t
+    running: jax.Array | None = None  # () bool, the episode has not ended (None: it never ends early)
 
 
 def explore(act_fn: Callable[[jax.Array], jax.Array], exploration_cov: float) -> PolicyFn:
@@ -75,8 +85,9 @@ def run_policy(
     with ``x_t = summary(b_t)`` (or ``s_t``), ``s_{t+1} = env.transition(.,
     s_t, a_t)``, ``o_{t+1} = env.observe(., s_{t+1})``, ``r_t =
     env.reward(s_t, a_t, s_{t+1})``, ``b_{t+1} = step(., b_t, a_t,
-    o_{t+1})``. ``terminal`` is not consulted: every episode has exactly
-    ``T`` steps. Pure and jittable; ``jax.vmap`` it over keys for a batch.
+    o_{t+1})``. For a task whose episodes end early, the steps after
+    ``terminal(s_{t+1})`` are not taken (module docstring). Pure and
+    jittable; ``jax.vmap`` it over keys for a batch.
 
     Args:
       key: PRNG key.
@@ -89,7 +100,8 @@ def run_policy(
         filter's summary (oracle controllers, references, tests).
 
     Returns:
-      ``Execution``; actions are recorded as applied (clipped).
+      ``Execution``; actions are recorded as applied (clipped); with a
+      ``transition_mask`` where the task's episodes end early.
 
     Raises:
       ValueError: when ``env`` does not implement the protocol, ``horizon <
@@ -128,16 +140,30 @@ def run_policy(
         nxt_obs = env.observe(key_observe, nxt)
         reward = env.reward(carry.state, action, nxt)
         belief = online_filter.step(key_update, carry.belief, action, nxt_obs)
-        return _Carry(nxt, belief), (nxt, nxt_obs, action, reward, online_filter.summary(belief))
+        if carry.running is None:
+            return _Carry(nxt, belief), (nxt, nxt_obs, action, reward, online_filter.summary(belief), None)
+        # After the end: nothing moves, nothing is observed, nothing is earned (the step's values are dropped).
+        ran = carry.running
+        nxt, belief = where_step(ran, (nxt, belief), (carry.state, carry.belief))
+        missing = jnp.full_like(nxt_obs, jnp.nan) if jnp.issubdtype(nxt_obs.dtype, jnp.inexact) else nxt_obs
+        nxt_obs = jnp.where(ran, nxt_obs, missing)
+        action = jnp.where(ran, action, jnp.zeros_like(action))
+        reward = jnp.where(ran, reward, jnp.zeros_like(reward))
+        running = ran & ~jnp.asarray(env.terminal(nxt), bool)
+        return _Carry(nxt, belief, running), (nxt, nxt_obs, action, reward, online_filter.summary(belief), ran)
 
+    running0 = jnp.asarray(True) if ends_early(env) else None
     steps = (jax.random.split(key_steps, horizon), jnp.arange(horizon, dtype=jnp.int32))
-    _, (states, observations, actions, rewards, beliefs) = jax.lax.scan(_step, _Carry(state0, belief0), steps)
+    _, (states, observations, actions, rewards, beliefs, mask) = jax.lax.scan(
+        _step, _Carry(state0, belief0, running0), steps
+    )
     return Execution(
         states=jnp.concatenate([state0[None], states]),
         observations=jnp.concatenate([obs0[None], observations]),
         actions=actions,
         rewards=rewards,
         beliefs=jnp.concatenate([online_filter.summary(belief0)[None], beliefs]),
+        transition_mask=mask,
     )
 
 

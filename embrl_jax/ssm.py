@@ -9,6 +9,17 @@ The model (``docs/design.md`` conventions)::
 A trajectory of length T has ``observations (T+1, O)``, ``actions (T, A)``
 and ``states (T+1, D)``. A NaN entry of ``observations`` means "not
 observed"; a row of NaN is a time step with prediction only.
+
+Episodes that end early (a task's ``terminal``) keep the fixed shapes and
+carry a ``transition_mask (T,)`` bool: ``False`` at step ``t`` means the
+transition ``s_t -> s_{t+1}`` (and the observation ``o_{t+1}``) did not
+happen. The filters, smoothers and ELBO terms that take a
+``transition_mask`` treat such a step as no step at all: the state stays
+where it is (``s_{t+1} = s_t``), ``o_{t+1}`` is ignored, and the step adds
+nothing to a log-likelihood, a ``Q`` or an entropy. An episode that ended
+at ``s_k`` (mask ``True`` for ``t < k`` only) therefore gives the same
+posterior over ``s_{0:k}`` and the same ELBO as the same data cut to length
+``k``. ``None`` (the default everywhere) means every step happened.
 """
 
 from __future__ import annotations
@@ -219,6 +230,37 @@ def sample_trajectory(key: jax.Array, ssm: GaussianSSM, actions: ArrayLike) -> T
     return Trajectory(states, observations)
 
 
+def check_transition_mask(transition_mask, num_steps: int) -> jax.Array | None:
+    """``transition_mask`` as a ``(T,)`` bool array (``None`` stays ``None``).
+
+    Raises:
+      ValueError: when it is not ``(num_steps,)``, or not boolean (a float
+        mask would silently be read as "nonzero").
+    """
+    if transition_mask is None:
+        return None
+    shape = _shape(transition_mask)
+    if shape != (int(num_steps),):
+        raise ValueError(f"transition_mask must have shape (T,) = ({int(num_steps)},), one entry per action, got {shape}")
+    mask = jnp.asarray(transition_mask)
+    if mask.dtype != jnp.bool_:
+        raise ValueError(f"transition_mask must be boolean (True: the step happened), got dtype {mask.dtype}")
+    return mask
+
+
+def where_step(happened: jax.Array, new, old):
+    """``new`` where a step ``happened`` (a ``()`` bool), else ``old``: a pytree select for masked steps."""
+    return jax.tree.map(lambda n, o: jnp.where(happened, n, o), new, old)
+
+
+def masked_observations(observations: jax.Array, transition_mask: jax.Array | None) -> jax.Array:
+    """``observations (T+1, ...)`` with ``o_{t+1}`` set to NaN (missing) where step ``t`` did not happen."""
+    if transition_mask is None:
+        return observations
+    seen = jnp.concatenate([jnp.ones((1,), bool), transition_mask])
+    return jnp.where(seen.reshape((-1,) + (1,) * (observations.ndim - 1)), observations, jnp.nan)
+
+
 def observation_mask(observation: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Splits an observation into its finite part and a mask of observed entries.
 
@@ -249,7 +291,13 @@ def missing_log_norm(mask: jax.Array) -> jax.Array:
     return -0.5 * jnp.log(2.0 * jnp.pi) * jnp.sum(1.0 - mask)
 
 
-def log_joint(ssm: GaussianSSM, states: ArrayLike, observations: ArrayLike, actions: ArrayLike) -> jax.Array:
+def log_joint(
+    ssm: GaussianSSM,
+    states: ArrayLike,
+    observations: ArrayLike,
+    actions: ArrayLike,
+    transition_mask: ArrayLike | None = None,
+) -> jax.Array:
     """Complete-data log-likelihood ``log p(s_{0:T}, o_{0:T} | a_{0:T-1})``.
 
     The negative of the paper's Eq. (4) up to its ``(2 pi)`` constants, which
@@ -260,6 +308,8 @@ def log_joint(ssm: GaussianSSM, states: ArrayLike, observations: ArrayLike, acti
       states: ``(T+1, D)``.
       observations: ``(T+1, O)``.
       actions: ``(T, A)``.
+      transition_mask: optional ``(T,)`` bool; a step that did not happen
+        adds neither its transition nor its observation term (module docstring).
 
     Returns:
       ``()``.
@@ -267,12 +317,16 @@ def log_joint(ssm: GaussianSSM, states: ArrayLike, observations: ArrayLike, acti
     states = jnp.asarray(states)
     observations = jnp.asarray(observations)
     actions = jnp.asarray(actions)
+    transition_mask = check_transition_mask(transition_mask, actions.shape[0])
     chol_0 = linalg.cholesky(ssm.init_cov)
     chol_q = linalg.cholesky(ssm.transition_cov)
     init = linalg.mvn_log_prob(states[0], ssm.init_mean, chol_0)
     predicted = jax.vmap(ssm.transition_fn)(states[:-1], actions)
-    trans = jnp.sum(linalg.mvn_log_prob(states[1:], predicted, chol_q))
-    return init + trans + log_observation_path(ssm, states, observations)
+    trans = linalg.mvn_log_prob(states[1:], predicted, chol_q)
+    if transition_mask is not None:
+        trans = jnp.where(transition_mask, trans, 0.0)
+        observations = masked_observations(observations, transition_mask)
+    return init + jnp.sum(trans) + log_observation_path(ssm, states, observations)
 
 
 def log_observation_path(ssm: GaussianSSM, states: ArrayLike, observations: ArrayLike) -> jax.Array:

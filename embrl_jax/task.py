@@ -6,7 +6,9 @@ hashable and static under ``jax.jit``) with two faces:
 
 * the **simulator**, used to collect data: ``init(key) -> s_0``,
   ``transition(key, s, a) -> s'``, ``observe(key, s) -> o``,
-  ``reward(s, a, s') -> ()`` and ``terminal(s) -> bool``;
+  ``reward(s, a, s') -> ()`` and ``terminal(s) -> bool`` (a task whose
+  ``terminal`` depends on the state has episodes that end early:
+  ``ends_early``);
 * the **parts a learner may know**: ``observation_fn``, ``observation_cov``,
   ``init_mean``, ``init_cov``, ``reward_known``, ``observation_log_prob``,
   optionally ``observation_reward(o, a, o') -> ()`` (the reward of a task
@@ -19,7 +21,11 @@ Q)``; ``o_t = g(s_t) + w``, ``w ~ N(0, R)``; ``s_0 ~ N(mu0, Sigma0)``, and
 ``true_ssm().transition_fn`` is ``f(s, clip(a))`` exactly, so filtering with
 ``true_ssm()`` is filtering with the true model. A trajectory of length ``T``
 has ``states (T+1, D)``, ``observations (T+1, *obs_shape)``, ``actions (T,
-A)`` and ``rewards (T,)`` with ``r_t = r(s_t, a_t, s_{t+1})``.
+A)`` and ``rewards (T,)`` with ``r_t = r(s_t, a_t, s_{t+1})``. An episode
+that ended at ``s_k`` (``terminal(s_k)``, ``k < T``) keeps these shapes and
+adds ``transition_mask (T,)``, ``True`` for ``t < k``: after the end the
+state stays ``s_k``, observations are NaN (missing), actions and rewards 0,
+and nothing downstream counts those steps (``embrl_jax.ssm``).
 
 The built-in tasks live in the top-level ``envs`` package
 (``envs.make("pendulum")``); any object with these attributes works with
@@ -33,6 +39,7 @@ from typing import Callable, NamedTuple, Protocol, runtime_checkable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend.core import Literal
 
 from embrl_jax.ssm import GaussianSSM
 
@@ -81,7 +88,7 @@ class POMDP(Protocol):
         ...
 
     def terminal(self, state: jax.Array) -> jax.Array:
-        """Whether ``state`` ends an episode (``()`` bool); rollouts run the full horizon regardless."""
+        """Whether ``state`` ends an episode (``()`` bool), evaluated on the state an action leads to."""
         ...
 
     def observation_fn(self, state: jax.Array) -> jax.Array:
@@ -113,6 +120,51 @@ class TaskTrajectory(NamedTuple):
     observations: jax.Array  # (T+1, *obs_shape)
     actions: jax.Array  # (T, A) actions as applied (clipped to the bounds)
     rewards: jax.Array  # (T,) r(s_t, a_t, s_{t+1})
+    # (T,) bool, the steps that happened: True until the episode ended (module docstring). None for a task
+    # whose episodes never end early (ends_early), which keeps their programs and buffers as they were.
+    transition_mask: jax.Array | None = None
+
+
+def _depends_on_input(fn: Callable, example) -> bool:
+    """Whether ``fn(example)``'s output depends on its input, by a walk over its jaxpr (nothing is computed).
+
+    Conservative: an equation with any dependent input makes all its outputs dependent.
+    """
+    jaxpr = jax.make_jaxpr(fn)(example).jaxpr
+    dependent = set(jaxpr.invars)
+    for eqn in jaxpr.eqns:
+        if any(not isinstance(v, Literal) and v in dependent for v in eqn.invars):
+            dependent.update(eqn.outvars)
+    return any(not isinstance(v, Literal) and v in dependent for v in jaxpr.outvars)
+
+
+def state_terminal(env: POMDP) -> Callable[[jax.Array], jax.Array] | None:
+    """``env.terminal`` where episodes end early (``ends_early``), else ``None``: what a state-space MDP ends with."""
+    return env.terminal if ends_early(env) else None
+
+
+def ends_early(env: POMDP) -> bool:
+    """Whether ``env``'s episodes can end before the horizon (static).
+
+    ``env.terminates`` (a bool) when the task says; otherwise True exactly
+    when ``terminal`` depends on the state or is constantly True, which is
+    decided from its traced program (False for an object without a
+    ``terminal``). The built-in tasks' ``terminal`` is constantly False:
+    their episodes run the full horizon and their data carry no
+    ``transition_mask``.
+    """
+    declared = getattr(env, "terminates", None)
+    if declared is not None:
+        if not isinstance(declared, (bool, np.bool_)):
+            raise ValueError(f"{type(env).__name__}.terminates must be a bool, got {declared!r}")
+        return bool(declared)
+    if not hasattr(env, "terminal"):  # a learner's view of a task's known parts, without a simulator
+        return False
+    state = jax.ShapeDtypeStruct((int(env.state_dim),), jnp.result_type(float))
+    if _depends_on_input(env.terminal, state):
+        return True
+    with jax.ensure_compile_time_eval():  # a constant, also when called while tracing
+        return bool(env.terminal(jnp.zeros(state.shape, state.dtype)))
 
 
 def obs_shape(env: POMDP) -> tuple[int, ...]:
@@ -165,6 +217,7 @@ def check_task(env: POMDP) -> None:
         ("transition(key, s, a)", jax.eval_shape(env.transition, key, state, action), (dim,)),
         ("observe(key, s)", jax.eval_shape(env.observe, key, state), obs_shape(env)),
         ("reward(s, a, s')", jax.eval_shape(env.reward, state, action, state), ()),
+        ("terminal(s)", jax.eval_shape(env.terminal, state), ()),
     )
     if env.observation_log_prob is None:  # a custom density's observation_fn may be anything
         checks += (("observation_fn(s)", jax.eval_shape(env.observation_fn, state), (int(env.obs_dim),)),)

@@ -30,14 +30,13 @@ import jax
 import jax.numpy as jnp
 
 from embrl_jax import buffer as replay
-from embrl_jax import ppo
+from embrl_jax import ppo, task
 from embrl_jax.config import EXECUTION_FILTERS, POLICY_UPDATES, PRIOR_STEPS, TrainConfig
 from embrl_jax.em import keep_finite
 from embrl_jax.learners import TRAINERS, ModelLearner, make_learner
 from embrl_jax.learners.base import LearnInfo
-from embrl_jax.metrics import Metrics, action_diagnostics
+from embrl_jax.metrics import Metrics, action_diagnostics, reached, step_mean
 from embrl_jax.rollout import Execution, explore, run_policy
-from embrl_jax.task import TaskTrajectory
 
 
 class TrainState(NamedTuple):
@@ -48,6 +47,9 @@ class TrainState(NamedTuple):
     buffer: replay.ReplayBuffer
     key: jax.Array
     outer_step: jax.Array  # () int32
+    # () int32 steps taken on the true system, where episodes end early (task.ends_early); None otherwise,
+    # where it is outer_step * trajectories_per_step * horizon
+    env_steps: jax.Array | None = None
 
 
 class Trainer(NamedTuple):
@@ -77,7 +79,7 @@ def estimation_error(learner: ModelLearner, evals: Execution) -> jax.Array:
     """Mean squared error of the filter's summary against the true state (NaN where it is no state estimate)."""
     if not learner.estimates_state:
         return jnp.asarray(jnp.nan, evals.rewards.dtype)
-    return jnp.mean((evals.beliefs - evals.states) ** 2)
+    return step_mean((evals.beliefs - evals.states) ** 2, reached(evals.transition_mask))
 
 
 def policy_std(policy: ppo.PPOState) -> jax.Array:
@@ -95,7 +97,7 @@ def heldout_reward_error(env, learner: ModelLearner, model, evals: Execution) ->
         return jnp.asarray(jnp.nan, evals.rewards.dtype)
     reward = jax.vmap(jax.vmap(learner.reward(model)))
     predicted = reward(evals.states[:, :-1], evals.actions, evals.states[:, 1:])
-    return jnp.mean((predicted - evals.rewards) ** 2)
+    return step_mean((predicted - evals.rewards) ** 2, evals.transition_mask)
 
 
 class Learned(NamedTuple):
@@ -206,6 +208,7 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
         return Trainer(*TRAINERS[config.method](env, config))
     learner = make_learner(env, config)
     horizon = int(env.horizon)
+    ends_early = task.ends_early(env)
 
     def episodes(key, state: TrainState, num: int, exploration_cov: float | None) -> Execution:
         return policy_episodes(key, env, learner, state.model, state.policy, num, exploration_cov)
@@ -216,9 +219,10 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
         policy_state = ppo.ppo_init(key_policy, config.ppo, learner.policy_dim, env.action_dim, learner.policy_angle_dims)
         # Only the trajectory's shapes are needed: trace one episode, do not run it.
         shapes = jax.eval_shape(lambda: episodes(key, TrainState(model_state, policy_state, None, key, 0), 1, None))
-        example = TaskTrajectory(*(jnp.zeros(x.shape[1:], x.dtype) for x in shapes.trajectory()))
+        example = jax.tree.map(lambda x: jnp.zeros(x.shape[1:], x.dtype), shapes.trajectory())
         buf = replay.buffer_init(example, config.buffer_capacity)
-        return TrainState(model_state, policy_state, buf, key_state, jnp.zeros((), jnp.int32))
+        env_steps = jnp.zeros((), jnp.int32) if ends_early else None
+        return TrainState(model_state, policy_state, buf, key_state, jnp.zeros((), jnp.int32), env_steps)
 
     def outer_step(state: TrainState, _) -> tuple[TrainState, Metrics]:
         """Collect, learn the model, optimize the policy in it, evaluate."""
@@ -227,11 +231,16 @@ def make_trainer(env, config: TrainConfig) -> Trainer:
         buf = replay.buffer_add(state.buffer, data)
 
         model_state, policy_state, infos, ppo_info, _ = learn_and_optimize(key_model, key_ppo, learner, config, state, buf)
-        new_state = TrainState(model_state, policy_state, buf, key, state.outer_step + 1)
+        outer = state.outer_step + 1
+        if ends_early:  # the steps before each episode ended
+            env_steps = state.env_steps + jnp.sum(data.transition_mask, dtype=jnp.int32)
+        else:
+            env_steps = (outer * config.trajectories_per_step * horizon).astype(jnp.int32)
+        new_state = TrainState(model_state, policy_state, buf, key, outer, env_steps if ends_early else None)
         evals = episodes(key_eval, new_state, config.eval_episodes, None)
-        abs_action, saturation = action_diagnostics(env, evals.actions)
+        abs_action, saturation = action_diagnostics(env, evals.actions, evals.transition_mask)
         metrics = Metrics(
-            env_steps=(new_state.outer_step * config.trajectories_per_step * horizon).astype(jnp.int32),
+            env_steps=env_steps,
             eval_return=jnp.mean(jnp.sum(evals.rewards, axis=-1)),
             model_error=learner.model_error(model_state, data),
             estimation_error=estimation_error(learner, evals),

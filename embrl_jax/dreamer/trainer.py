@@ -50,7 +50,7 @@ from embrl_jax.dreamer.config import DreamerConfig
 from embrl_jax.filters.online import OnlineFilter
 from embrl_jax.metrics import Metrics, action_diagnostics
 from embrl_jax.rollout import run_policy
-from embrl_jax.task import check_task, obs_shape
+from embrl_jax.task import check_task, ends_early, obs_shape
 
 
 class Episode(NamedTuple):
@@ -300,7 +300,9 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
 
     Raises:
       ValueError: when ``env`` does not implement the task protocol, its
-        observations are not vectors, or ``config`` is not a ``DreamerConfig``.
+        observations are not vectors, its episodes end early
+        (``task.ends_early``: its replay does not yet cut sequences at an
+        episode's end), or ``config`` is not a ``DreamerConfig``.
 
     >>> import jax, envs
     >>> from embrl_jax.dreamer import make_dreamer_trainer, tiny_config
@@ -318,6 +320,11 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
     shape = obs_shape(env)
     if len(shape) != 1:
         raise ValueError(f"DreamerV3 here needs vector observations (O,), got observation shape {shape}")
+    if ends_early(env):
+        raise ValueError(
+            f"DreamerV3 here does not support tasks whose episodes end early ({type(env).__name__}.terminal "
+            "depends on the state): its replay would train on the steps after an episode ended"
+        )
     obs_dim, action_dim, horizon = shape[0], int(env.action_dim), int(env.horizon)
     env_steps_per_outer_step = config.trajectories_per_step * horizon
     max_updates = updates_bound(env_steps_per_outer_step, config)

@@ -32,6 +32,7 @@ class ParticlePosterior(NamedTuple):
     """Trajectories representing ``q(s_{0:T})`` for the Monte Carlo ``Q``."""
 
     trajectories: jax.Array  # (M, T+1, D)
+    transition_mask: jax.Array | None = None  # (T,) bool, the steps that happened (None: all)
 
 
 def expected_log_joint(
@@ -51,8 +52,9 @@ def expected_log_joint(
             actions,
             observation_log_prob=observation_log_prob,
             observation_terms=observation_terms,
+            transition_mask=posterior.transition_mask,
         )
-    return gaussian_expected_log_joint(ssm, posterior, observations, actions)
+    return gaussian_expected_log_joint(ssm, posterior, observations, actions, posterior.transition_mask)
 
 
 class EStepOut(NamedTuple):
@@ -114,15 +116,17 @@ class EStep(NamedTuple):
     or entropy estimator the configuration names.
     """
 
-    # (key, filter_ssm, model_ssm, observations (T+1, O), actions (T, A), select () bool, observation_log_prob)
-    # -> EStepOut: the posterior of one trajectory with evidence-gated smoothing (``e_step``)
+    # (key, filter_ssm, model_ssm, observations (T+1, O), actions (T, A), select () bool, observation_log_prob,
+    # transition_mask (T,) or None) -> EStepOut: the posterior of one trajectory with evidence-gated smoothing
+    # (``e_step``); the posterior carries the mask, so its Q and entropy count only the steps that happened
     posterior: Callable[..., EStepOut]
     # (ssm, posterior, observations, actions, observation_terms) -> () Q(phi; q) of one trajectory; the
     # particle posterior's observation terms are its E-step's (the Gaussian one's are None)
     expected_log_joint: Callable[..., jax.Array]
     means: Callable[[Any], jax.Array]  # posterior (..., ) -> its means (..., T+1, D)
-    # (key, ssm, observations (T+1, O), actions (T, A), observation_log_prob) -> () the filter's log p(o | a)
-    # under ``ssm``: exact for the EKF's linearization, the PF's unbiased-likelihood estimate's log with particles
+    # (key, ssm, observations (T+1, O), actions (T, A), observation_log_prob, transition_mask) -> () the
+    # filter's log p(o | a) under ``ssm``: exact for the EKF's linearization, the PF's unbiased-likelihood
+    # estimate's log with particles
     log_likelihood: Callable[..., jax.Array]
 
 
@@ -132,9 +136,10 @@ def make_e_step(config: EMConfig) -> EStep:
         return EStep(functools.partial(_gaussian_e_step, config=config), _gaussian_q, lambda posterior: posterior.means,
                      functools.partial(_gaussian_log_likelihood, config=config))
     if config.entropy_estimator == "marginal":  # the paper's plug-in on the filter's weighted particles
-        filtered_entropy = lambda pf, paths: weighted_particle_entropy(pf.particles, pf.log_weights)
+        filtered_entropy = lambda pf, paths: weighted_particle_entropy(pf.particles, pf.log_weights,
+                                                                       pf.transition_mask)
     else:
-        filtered_entropy = lambda pf, paths: particle_entropy(paths, config.entropy_estimator)
+        filtered_entropy = lambda pf, paths: particle_entropy(paths, config.entropy_estimator, pf.transition_mask)
     posterior = {"backward": _particle_e_step, "ancestors": _ancestor_e_step}[config.particle_smoother]
     return EStep(
         functools.partial(posterior, config=config, filtered_entropy=filtered_entropy),
@@ -153,6 +158,7 @@ def e_step(
     config: EMConfig,
     select: jax.Array,
     observation_log_prob: Callable | None = None,
+    transition_mask: jax.Array | None = None,
 ) -> EStepOut:
     """Posterior of one trajectory with evidence-gated smoothing (§V-C).
 
@@ -171,29 +177,34 @@ def e_step(
       config: settings.
       select: ``()`` bool; when False the smoothed posterior is used outright.
       observation_log_prob: the task's custom observation density, if any.
+      transition_mask: optional ``(T,)`` bool, the steps that happened
+        (an episode that ended early; ``embrl_jax.ssm``).
 
     Returns:
       ``EStepOut``.
     """
-    return make_e_step(config).posterior(key, filter_ssm, model_ssm, observations, actions, select, observation_log_prob)
+    return make_e_step(config).posterior(key, filter_ssm, model_ssm, observations, actions, select,
+                                         observation_log_prob, transition_mask)
 
 
 def _gaussian_q(ssm, posterior, observations, actions, observation_terms=None):
     del observation_terms  # the Gaussian observation model is evaluated in closed form
-    return gaussian_expected_log_joint(ssm, posterior, observations, actions)
+    return gaussian_expected_log_joint(ssm, posterior, observations, actions, posterior.transition_mask)
 
 
 def _particle_q(ssm, posterior, observations, actions, observation_terms=None):
     return particle_expected_log_joint(ssm, posterior.trajectories, observations, actions,
-                                       observation_terms=observation_terms)
+                                       observation_terms=observation_terms, transition_mask=posterior.transition_mask)
 
 
-def _gaussian_log_likelihood(key, ssm, observations, actions, observation_log_prob, *, config):
+def _gaussian_log_likelihood(key, ssm, observations, actions, observation_log_prob, transition_mask=None, *, config):
     del key, observation_log_prob  # deterministic; Gaussian observation model
-    return extended_kalman_filter(ssm, observations, actions, outlier_threshold=config.outlier_threshold).log_likelihood
+    return extended_kalman_filter(ssm, observations, actions, outlier_threshold=config.outlier_threshold,
+                                  transition_mask=transition_mask).log_likelihood
 
 
-def _configured_pf(key, ssm, observations, actions, observation_log_prob, config, keep_transition_means=False):
+def _configured_pf(key, ssm, observations, actions, observation_log_prob, config, keep_transition_means=False,
+                   transition_mask=None):
     """``bootstrap_particle_filter`` with ``config``'s particles, resampling and outlier gate."""
     return bootstrap_particle_filter(
         key,
@@ -206,25 +217,30 @@ def _configured_pf(key, ssm, observations, actions, observation_log_prob, config
         observation_log_prob=observation_log_prob,
         outlier_threshold=config.outlier_threshold,
         keep_transition_means=keep_transition_means,
+        transition_mask=transition_mask,
     )
 
 
-def _particle_log_likelihood(key, ssm, observations, actions, observation_log_prob, *, config):
-    return _configured_pf(key, ssm, observations, actions, observation_log_prob, config).log_likelihood
+def _particle_log_likelihood(key, ssm, observations, actions, observation_log_prob, transition_mask=None, *, config):
+    return _configured_pf(key, ssm, observations, actions, observation_log_prob, config,
+                          transition_mask=transition_mask).log_likelihood
 
 
-def _gaussian_e_step(key, filter_ssm, model_ssm, observations, actions, select, observation_log_prob, *, config):
+def _gaussian_e_step(key, filter_ssm, model_ssm, observations, actions, select, observation_log_prob,
+                     transition_mask=None, *, config):
     """EK-EMBRL's E-step: EKF and RTS smoother, closed-form Q and H (§VI-A)."""
     del key, observation_log_prob  # deterministic; Gaussian observation model
-    filt = extended_kalman_filter(filter_ssm, observations, actions, outlier_threshold=config.outlier_threshold)
+    filt = extended_kalman_filter(filter_ssm, observations, actions, outlier_threshold=config.outlier_threshold,
+                                  transition_mask=transition_mask)
     smooth = rts_smoother(filt)
     gated = filt.gated
     if config.outlier_threshold is not None:
         observations = scored_observations(observations, gated)
-    filt = GaussianPosterior(filt.means, filt.covs, filt.cross_covs, filt.log_likelihood, filt.num_gated)
-    h_f, h_s = gaussian_entropy(filt), gaussian_entropy(smooth)
-    elbo_f = gaussian_expected_log_joint(model_ssm, filt, observations, actions) + h_f
-    elbo_s = gaussian_expected_log_joint(model_ssm, smooth, observations, actions) + h_s
+    filt = GaussianPosterior(filt.means, filt.covs, filt.cross_covs, filt.log_likelihood, filt.num_gated,
+                             transition_mask)
+    h_f, h_s = gaussian_entropy(filt, transition_mask), gaussian_entropy(smooth, transition_mask)
+    elbo_f = _gaussian_q(model_ssm, filt, observations, actions) + h_f
+    elbo_s = _gaussian_q(model_ssm, smooth, observations, actions) + h_s
     return _gated_choice(select, smooth, h_s, elbo_s, filt, h_f, elbo_f, gated)
 
 
@@ -240,37 +256,41 @@ class _Filtered(NamedTuple):
 
 
 def _particle_filtered(key_pf, key_trace, filter_ssm, model_ssm, observations, actions, observation_log_prob, config,
-                       filtered_entropy, keep_transition_means) -> _Filtered:
+                       filtered_entropy, keep_transition_means, transition_mask) -> _Filtered:
     """The bootstrap PF and ``config.num_smoothed`` ancestor-traced paths, scored by Monte Carlo."""
     # keep_transition_means: the backward smoother reuses f(s_t^j, a_t)
-    pf = _configured_pf(key_pf, filter_ssm, observations, actions, observation_log_prob, config, keep_transition_means)
+    pf = _configured_pf(key_pf, filter_ssm, observations, actions, observation_log_prob, config, keep_transition_means,
+                        transition_mask)
     if config.outlier_threshold is not None:
         observations = scored_observations(observations, pf.gated)
-    traced = ParticlePosterior(trace_ancestors(key_trace, pf, config.num_smoothed))
+    traced = ParticlePosterior(trace_ancestors(key_trace, pf, config.num_smoothed), transition_mask)
     h_f = filtered_entropy(pf, traced.trajectories)
-    terms_f = particle_observation_terms(model_ssm, traced.trajectories, observations, observation_log_prob)
+    terms_f = particle_observation_terms(model_ssm, traced.trajectories, observations, observation_log_prob,
+                                         transition_mask)
     elbo_f = _particle_q(model_ssm, traced, observations, actions, observation_terms=terms_f) + h_f
     return _Filtered(pf, observations, traced, h_f, terms_f, elbo_f)
 
 
-def _ancestor_e_step(key, filter_ssm, model_ssm, observations, actions, select, observation_log_prob, *, config,
-                     filtered_entropy):
+def _ancestor_e_step(key, filter_ssm, model_ssm, observations, actions, select, observation_log_prob,
+                     transition_mask=None, *, config, filtered_entropy):
     """P-EMBRL's E-step without a smoother: the filter's ancestor-traced paths (§VI-B)."""
     del select  # one candidate
     key_pf, key_trace, _ = jax.random.split(key, 3)  # the backward E-step's keys, so both filter alike
     f = _particle_filtered(key_pf, key_trace, filter_ssm, model_ssm, observations, actions, observation_log_prob,
-                           config, filtered_entropy, keep_transition_means=False)
+                           config, filtered_entropy, keep_transition_means=False, transition_mask=transition_mask)
     return EStepOut(f.traced, f.entropy, jnp.asarray(False), f.elbo, f.elbo, f.elbo, f.pf.gated, f.terms)
 
 
-def _particle_e_step(key, filter_ssm, model_ssm, observations, actions, select, observation_log_prob, *, config,
-                     filtered_entropy):
+def _particle_e_step(key, filter_ssm, model_ssm, observations, actions, select, observation_log_prob,
+                     transition_mask=None, *, config, filtered_entropy):
     """P-EMBRL's E-step: bootstrap PF and backward-simulation paths, Monte Carlo Q and H (§VI-B)."""
     key_pf, key_trace, key_smooth = jax.random.split(key, 3)
     f = _particle_filtered(key_pf, key_trace, filter_ssm, model_ssm, observations, actions, observation_log_prob,
-                           config, filtered_entropy, keep_transition_means=True)
-    smooth = ParticlePosterior(backward_simulation_smoother(key_smooth, filter_ssm, f.pf, actions, config.num_smoothed))
-    h_s = particle_entropy(smooth.trajectories, config.entropy_estimator)
-    terms_s = particle_observation_terms(model_ssm, smooth.trajectories, f.observations, observation_log_prob)
+                           config, filtered_entropy, keep_transition_means=True, transition_mask=transition_mask)
+    smooth = ParticlePosterior(backward_simulation_smoother(key_smooth, filter_ssm, f.pf, actions, config.num_smoothed),
+                               transition_mask)
+    h_s = particle_entropy(smooth.trajectories, config.entropy_estimator, transition_mask)
+    terms_s = particle_observation_terms(model_ssm, smooth.trajectories, f.observations, observation_log_prob,
+                                         transition_mask)
     elbo_s = _particle_q(model_ssm, smooth, f.observations, actions, observation_terms=terms_s) + h_s
     return _gated_choice(select, smooth, h_s, elbo_s, f.traced, f.entropy, f.elbo, f.pf.gated, terms_s, f.terms)

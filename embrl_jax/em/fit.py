@@ -37,6 +37,8 @@ class Batch(NamedTuple):
     observations: jax.Array  # (B, T+1, O) (or (B, T+1, ...) with a custom observation density)
     actions: jax.Array  # (B, T, A)
     rewards: jax.Array | None = None  # (B, T); needed only where the reward is learned (env.reward_known False)
+    # (B, T) bool, the steps that happened (episodes that ended early, ``embrl_jax.ssm``); None: all did
+    transition_mask: jax.Array | None = None
 
 
 def dynamics_optimizer(config: EMConfig) -> optax.GradientTransformation:

@@ -22,18 +22,23 @@ class _Rows(NamedTuple):
     valid: jax.Array  # (B, T) bool, all three finite (and the trajectory not left out)
 
 
-def transition_rows(inputs: jax.Array, actions: jax.Array, keep: jax.Array | None = None) -> _Rows:
+def transition_rows(
+    inputs: jax.Array, actions: jax.Array, keep: jax.Array | None = None, transition_mask: jax.Array | None = None
+) -> _Rows:
     """The transitions of ``inputs (B, T+1, X)`` and ``actions (B, T, A)``, rows with a non-finite entry masked.
 
-    ``keep`` ``(B,)`` bool leaves whole trajectories out. Masked rows are set
-    to zeros, so that a model evaluated on them stays finite (and so does its
-    gradient, which the mask multiplies by zero).
+    ``keep`` ``(B,)`` bool leaves whole trajectories out, ``transition_mask``
+    ``(B, T)`` bool the steps that did not happen (episodes that ended
+    early). Masked rows are set to zeros, so that a model evaluated on them
+    stays finite (and so does its gradient, which the mask multiplies by zero).
     """
     x, nxt = inputs[:, :-1], inputs[:, 1:]
     finite = lambda v: jnp.all(jnp.isfinite(v), axis=-1)
     valid = finite(x) & finite(nxt) & finite(actions)
     if keep is not None:
         valid = valid & keep[:, None]
+    if transition_mask is not None:
+        valid = valid & transition_mask
     zero = lambda v: jnp.where(valid[..., None], v, jnp.zeros_like(v))
     return _Rows(zero(x), zero(actions), zero(nxt), valid)
 
@@ -44,7 +49,7 @@ def faulty_trajectories(inputs: jax.Array, actions: jax.Array) -> jax.Array:
     return jnp.any(jnp.isinf(flat(inputs)), axis=-1) | ~jnp.all(jnp.isfinite(flat(actions)), axis=-1)
 
 
-def fit_reward(key, params, opt_state, states, actions, rewards, config: EMConfig, valid=None):
+def fit_reward(key, params, opt_state, states, actions, rewards, config: EMConfig, valid=None, transition_mask=None):
     """Adam steps on the reward model's MSE ``(r_t - r(s_t, a_t, s_{t+1}))^2`` over the finite transitions.
 
     Args:
@@ -56,13 +61,15 @@ def fit_reward(key, params, opt_state, states, actions, rewards, config: EMConfi
       config: ``reward_steps``, ``reward_learning_rate``, ``hidden``.
       valid: optional ``(B,)`` bool, the trajectories to fit (default all);
         transitions with a non-finite state, action or reward are left out too.
+      transition_mask: optional ``(B, T)`` bool; the steps that did not
+        happen are left out.
 
     Returns:
       ``(params, opt_state, final MSE)``; an update to non-finite parameters is not taken.
     """
     del key
     optimizer = optax.adam(config.reward_learning_rate)
-    rows = transition_rows(jax.lax.stop_gradient(states), actions, valid)
+    rows = transition_rows(jax.lax.stop_gradient(states), actions, valid, transition_mask)
     rows = rows._replace(valid=rows.valid & jnp.isfinite(rewards))
     targets = jnp.where(rows.valid, rewards, jnp.zeros_like(rewards))
 

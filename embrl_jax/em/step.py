@@ -144,7 +144,7 @@ def subsample_posterior(key: jax.Array, posterior: ParticlePosterior, num: int) 
     """
     trajectories = posterior.trajectories
     picks = _subsample_indices(key, trajectories.shape[0], trajectories.shape[1], num)
-    return ParticlePosterior(jax.vmap(lambda paths, pick: paths[pick])(trajectories, picks))
+    return posterior._replace(trajectories=jax.vmap(lambda paths, pick: paths[pick])(trajectories, picks))
 
 
 def _subsample_indices(key: jax.Array, num_trajectories: int, num_paths: int, num: int) -> jax.Array:
@@ -159,7 +159,7 @@ def _stochastic_m_loss(dynamics: models.DynamicsParams, scored: _Scored, ctx: _C
     picks = _subsample_indices(key, trajectories.shape[0], trajectories.shape[1], ctx.config.m_step_samples)
     take = jax.vmap(lambda x, pick: x[pick])
     subset = scored._replace(
-        posterior=ParticlePosterior(take(trajectories, picks)),
+        posterior=scored.posterior._replace(trajectories=take(trajectories, picks)),
         observation_terms=take(scored.observation_terms, picks),
     )
     return _m_loss(dynamics, subset, ctx)
@@ -168,8 +168,8 @@ def _stochastic_m_loss(dynamics: models.DynamicsParams, scored: _Scored, ctx: _C
 def _e_step_all(keys: jax.Array, filter_ssm: GaussianSSM, model_ssm: GaussianSSM, ctx: _Context) -> EStepOut:
     """``e_step`` on every trajectory of the batch (keys ``(B,)``)."""
     obs_log_prob = getattr(ctx.env, "observation_log_prob", None)
-    one = lambda k, o, a: ctx.e_step.posterior(k, filter_ssm, model_ssm, o, a, ctx.select, obs_log_prob)
-    return jax.vmap(one)(keys, ctx.batch.observations, ctx.batch.actions)
+    one = lambda k, o, a, m: ctx.e_step.posterior(k, filter_ssm, model_ssm, o, a, ctx.select, obs_log_prob, m)
+    return jax.vmap(one)(keys, ctx.batch.observations, ctx.batch.actions, ctx.batch.transition_mask)
 
 
 def _batch_e_step(key: jax.Array, dynamics: models.DynamicsParams, use_prior: jax.Array, ctx: _Context) -> EStepOut:
@@ -253,8 +253,8 @@ def batch_log_likelihood(key: jax.Array, dynamics: models.DynamicsParams, batch:
     ssm = models.dynamics_ssm(dynamics, env)
     obs_log_prob = getattr(env, "observation_log_prob", None)
     keys = jax.random.split(key, batch.actions.shape[0])
-    one = lambda k, o, a: e_step.log_likelihood(k, ssm, o, a, obs_log_prob)
-    return jax.vmap(one)(keys, batch.observations, batch.actions)
+    one = lambda k, o, a, m: e_step.log_likelihood(k, ssm, o, a, obs_log_prob, m)
+    return jax.vmap(one)(keys, batch.observations, batch.actions, batch.transition_mask)
 
 
 def searched_noise(
@@ -307,6 +307,12 @@ def _check_batch(batch: Batch, config: EMConfig, prior_ssm: GaussianSSM | None, 
         raise ValueError("EMConfig.prior_steps > 0 needs a prior_ssm")
     if batch.rewards is None and not env.reward_known:
         raise ValueError("batch.rewards is None, but the task's reward is learned (env.reward_known is False)")
+    mask = batch.transition_mask
+    if mask is not None and (tuple(mask.shape) != actions.shape[:2] or mask.dtype != jnp.bool_):
+        raise ValueError(
+            f"batch.transition_mask must be a bool array of shape (B, T) = {actions.shape[:2]}, got "
+            f"{mask.dtype}{tuple(mask.shape)}"
+        )
 
 
 def _initial_carry(state: EMState, batch: Batch) -> _EMCarry:
@@ -383,7 +389,8 @@ def model_learning_step(
     reward, reward_opt_state, reward_loss = state.reward, state.reward_opt_state, jnp.zeros((), dtype)
     if not env.reward_known:
         reward, reward_opt_state, reward_loss = fit_reward(
-            key_reward, state.reward, state.reward_opt_state, c.means, batch.actions, batch.rewards, config, c.valid
+            key_reward, state.reward, state.reward_opt_state, c.means, batch.actions, batch.rewards, config, c.valid,
+            batch.transition_mask,
         )
     new_state = EMState(c.dynamics, c.opt_state, reward, reward_opt_state, state.step + 1, c.step_scale)
     info = EMInfo(

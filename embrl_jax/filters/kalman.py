@@ -64,10 +64,12 @@ from embrl_jax.ssm import (
     GaussianSSM,
     check_ssm,
     check_trajectory,
+    check_transition_mask,
     check_values,
     masked_observation_cov,
     missing_log_norm,
     observation_mask,
+    where_step,
 )
 
 
@@ -96,6 +98,7 @@ class GaussianFilterResult(NamedTuple):
     transition_jacobians: jax.Array  # (T, D, D) F_t
     gated: jax.Array  # (T+1,) bool, o_t gated as an outlier (all False without outlier_threshold)
     num_gated: jax.Array  # () int32, sum of gated
+    transition_mask: jax.Array | None = None  # (T,) bool, the steps that happened (None: all)
 
 
 class GaussianPosterior(NamedTuple):
@@ -111,6 +114,7 @@ class GaussianPosterior(NamedTuple):
     cross_covs: jax.Array  # (T, D, D) Cov(s_{t+1}, s_t | o_{0:T})
     log_likelihood: jax.Array  # () the filter's log p(o_{0:T} | a) (of the observations not gated)
     num_gated: jax.Array = np.int32(0)  # () int32, observations the filter gated as outliers
+    transition_mask: jax.Array | None = None  # (T,) bool, the steps that happened (None: all)
 
 
 def linearize(fn, *args):
@@ -192,6 +196,13 @@ def _ekf_step(ssm: GaussianSSM, belief: GaussianBelief, action, observation, out
     mean, cov, log_lik, a, gated = _update(ssm, pred_mean, pred_cov, observation, outlier_threshold)
     cross = linalg.mm(linalg.mm(a, jac), belief.cov)
     return _StepOut(GaussianBelief(mean, cov), pred_mean, pred_cov, jac, cross, log_lik, gated)
+
+
+def _no_step(belief: GaussianBelief) -> _StepOut:
+    """A step that did not happen (``transition_mask``): the belief stays, ``F = I``, nothing is observed."""
+    eye = jnp.eye(belief.mean.shape[-1], dtype=belief.cov.dtype)
+    zero = jnp.zeros((), belief.cov.dtype)
+    return _StepOut(belief, belief.mean, belief.cov, eye, belief.cov, zero, jnp.asarray(False))
 
 
 def _check_outlier_threshold(outlier_threshold) -> float | None:
@@ -294,6 +305,7 @@ def extended_kalman_filter(
     observations: ArrayLike,
     actions: ArrayLike,
     outlier_threshold: float | None = None,
+    transition_mask: ArrayLike | None = None,
 ) -> GaussianFilterResult:
     """Runs the EKF over a trajectory (one ``lax.scan``).
 
@@ -305,6 +317,11 @@ def extended_kalman_filter(
         an observation whose innovation has squared Mahalanobis distance
         ``y^T S^{-1} y`` above it is treated as missing (module docstring);
         static (e.g. 25.0).
+      transition_mask: optional ``(T,)`` bool, ``False`` where step ``t``
+        did not happen (an episode that ended): the belief stays as it was,
+        ``o_{t+1}`` is ignored and the step adds nothing to the
+        log-likelihood (``embrl_jax.ssm``); the result carries it, so the
+        smoother honours it too.
 
     Returns:
       ``GaussianFilterResult`` with filtered ``means (T+1, D)``, ``covs (T+1,
@@ -328,6 +345,7 @@ def extended_kalman_filter(
     """
     outlier_threshold = _check_outlier_threshold(outlier_threshold)
     check_trajectory(ssm, observations, actions, allow_infinite=outlier_threshold is not None)
+    transition_mask = check_transition_mask(transition_mask, np.shape(actions)[0])
     dtype = _common_dtype(ssm, observations)
     observations = jnp.asarray(observations, dtype)
     actions = jnp.asarray(actions)
@@ -337,11 +355,14 @@ def extended_kalman_filter(
 
     def _step(belief, inputs):
         """EKF predict + update for one time step."""
-        action, observation = inputs
+        action, observation, happened = inputs
         out = _ekf_step(ssm, belief, action, observation, outlier_threshold)
+        if happened is not None:
+            out = where_step(happened, out, _no_step(belief))
         return out.belief, out
 
-    _, outs = jax.lax.scan(_step, GaussianBelief(mean0, cov0), (actions, observations[1:]))
+    inputs = (actions, observations[1:], transition_mask)
+    _, outs = jax.lax.scan(_step, GaussianBelief(mean0, cov0), inputs)
     gated = jnp.concatenate([gated0[None], outs.gated])
     return GaussianFilterResult(
         means=jnp.concatenate([mean0[None], outs.belief.mean]),
@@ -353,6 +374,7 @@ def extended_kalman_filter(
         transition_jacobians=outs.jacobian,
         gated=gated,
         num_gated=jnp.sum(gated, dtype=jnp.int32),
+        transition_mask=transition_mask,
     )
 
 
@@ -365,18 +387,23 @@ def rts_smoother(filtered: GaussianFilterResult) -> GaussianPosterior:
     Returns:
       ``GaussianPosterior`` with smoothed ``means (T+1, D)``, ``covs (T+1, D,
       D)``, ``cross_covs (T, D, D) = Cov(s_{t+1}, s_t | o_{0:T})``, and the
-      filter's ``log_likelihood`` and ``num_gated``. A gated step was
-      prediction only in the filter, so the smoother treats it as missing.
+      filter's ``log_likelihood``, ``num_gated`` and ``transition_mask``. A
+      gated step was prediction only in the filter, so the smoother treats
+      it as missing; a step that did not happen leaves the smoothed state
+      where it is (``s_t = s_{t+1}``).
     """
 
     def _step(carry, inputs):
         """RTS backward step from t+1 to t."""
         next_mean, next_cov = carry
-        mean, cov, pred_mean, pred_cov, jac = inputs
+        mean, cov, pred_mean, pred_cov, jac, happened = inputs
         gain = linalg.cho_solve(linalg.cholesky(pred_cov), linalg.mm(jac, cov)).T  # G = P F^T (P^-)^{-1}
         smooth_mean = mean + linalg.mv(gain, next_mean - pred_mean)
         smooth_cov = linalg.symmetrize(cov + linalg.mm(linalg.mm(gain, next_cov - pred_cov), gain.T))
         cross = linalg.mm(next_cov, gain.T)
+        if happened is not None:  # no step: s_t = s_{t+1}, so Cov(s_{t+1}, s_t) = Cov(s_{t+1})
+            smooth_mean, smooth_cov, cross = where_step(happened, (smooth_mean, smooth_cov, cross),
+                                                        (next_mean, next_cov, next_cov))
         return (smooth_mean, smooth_cov), (smooth_mean, smooth_cov, cross)
 
     last = (filtered.means[-1], filtered.covs[-1])
@@ -386,6 +413,7 @@ def rts_smoother(filtered: GaussianFilterResult) -> GaussianPosterior:
         filtered.predicted_means,
         filtered.predicted_covs,
         filtered.transition_jacobians,
+        getattr(filtered, "transition_mask", None),
     )
     _, (means, covs, cross) = jax.lax.scan(_step, last, inputs, reverse=True)
     return GaussianPosterior(
@@ -394,6 +422,7 @@ def rts_smoother(filtered: GaussianFilterResult) -> GaussianPosterior:
         cross_covs=cross,
         log_likelihood=filtered.log_likelihood,
         num_gated=filtered.num_gated,
+        transition_mask=getattr(filtered, "transition_mask", None),
     )
 
 
@@ -402,6 +431,7 @@ def extended_kalman_smoother(
     observations: ArrayLike,
     actions: ArrayLike,
     outlier_threshold: float | None = None,
+    transition_mask: ArrayLike | None = None,
 ) -> GaussianPosterior:
     """Extended Kalman (RTS) smoother: the EKF forward, one backward ``lax.scan``.
 
@@ -412,6 +442,8 @@ def extended_kalman_smoother(
       outlier_threshold: ``None`` or the filter's outlier gate (see
         ``extended_kalman_filter``); a gated observation is missing for the
         smoother too.
+      transition_mask: optional ``(T,)`` bool, the steps that happened (see
+        ``extended_kalman_filter``).
 
     Returns:
       ``GaussianPosterior`` with ``means (T+1, D)``, ``covs (T+1, D, D)``,
@@ -427,7 +459,7 @@ def extended_kalman_smoother(
     >>> post.means.shape, post.cross_covs.shape
     ((11, 1), (10, 1, 1))
     """
-    return rts_smoother(extended_kalman_filter(ssm, observations, actions, outlier_threshold))
+    return rts_smoother(extended_kalman_filter(ssm, observations, actions, outlier_threshold, transition_mask))
 
 
 def sample_gaussian_posterior(key: jax.Array, posterior, num_samples: int) -> jax.Array:

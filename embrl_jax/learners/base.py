@@ -22,7 +22,7 @@ from embrl_jax import em, metrics, models
 from embrl_jax.filters import online
 from embrl_jax.mdp import ModelMDP, mdp_from_ssm
 from embrl_jax.ssm import GaussianSSM
-from embrl_jax.task import TaskTrajectory
+from embrl_jax.task import TaskTrajectory, state_terminal
 
 ModelState = Any  # a pytree of arrays
 RewardFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]  # x (X,), a (A,), x' (X,) -> ()
@@ -88,13 +88,18 @@ def info_from_em(info: em.EMInfo) -> LearnInfo:
     )
 
 
-def gaussian_mdp(env, known, reward: Callable[[ModelState], RewardFn]) -> Callable[[em.EMState], ModelMDP]:
-    """The MDP of a learned ``f_phi, Q_phi`` with the known parts ``known`` (Algorithm 1, line 16)."""
+def gaussian_mdp(
+    env, known, reward: Callable[[ModelState], RewardFn], terminal: Callable[[jax.Array], jax.Array] | None = None
+) -> Callable[[em.EMState], ModelMDP]:
+    """The MDP of a learned ``f_phi, Q_phi`` with the known parts ``known`` (Algorithm 1, line 16).
+
+    ``terminal`` ends its episodes early (``None``: at the horizon only).
+    """
     horizon = int(env.horizon)
 
     def mdp(state: em.EMState) -> ModelMDP:
         ssm = models.dynamics_ssm(state.dynamics, known)
-        return mdp_from_ssm(ssm, reward(state), horizon, env.action_low, env.action_high)
+        return mdp_from_ssm(ssm, reward(state), horizon, env.action_low, env.action_high, terminal)
 
     return mdp
 
@@ -144,7 +149,7 @@ def state_space_learner(
         init=lambda key: em.em_init(key, env, em_config),
         step=step,
         reward=reward,
-        mdp=gaussian_mdp(env, env, reward),
+        mdp=gaussian_mdp(env, env, reward, state_terminal(env)),
         online_filter=filtered(env, em_config, execution),
         model_error=state_model_error,
         policy_dim=int(env.state_dim),
@@ -156,7 +161,7 @@ def state_space_learner(
 
 def state_model_error(state: em.EMState, data: TaskTrajectory) -> jax.Array:
     """One-step squared error of the learned mean map on the true states of ``data`` ``(B, ...)``."""
-    return metrics.one_step_error(state.dynamics, data.states, data.actions)
+    return metrics.one_step_error(state.dynamics, data.states, data.actions, transition_mask=data.transition_mask)
 
 
 def no_model_error(state: ModelState, data: TaskTrajectory) -> jax.Array:

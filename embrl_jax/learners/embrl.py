@@ -45,13 +45,13 @@ def learner(
     """
 
     def step(key: jax.Array, state: em.EMState, batch: TaskTrajectory):
-        data = em.Batch(batch.observations, batch.actions, batch.rewards)
+        data = em.Batch(batch.observations, batch.actions, batch.rewards, batch.transition_mask)
         state, info = em.model_learning_step(key, state, data, env, em_config, prior_ssm=prior_ssm)
         return state, base.info_from_em(info)
 
     def heldout_score(state: em.EMState, data: TaskTrajectory) -> jax.Array:
         """Mean filter log-likelihood of the held-out observations (common random numbers: a fixed key)."""
-        batch = em.Batch(data.observations, data.actions, data.rewards)
+        batch = em.Batch(data.observations, data.actions, data.rewards, data.transition_mask)
         values = em.batch_log_likelihood(jax.random.key(HELDOUT_SEED), state.dynamics, batch, env, em_config)
         return base.finite_mean(values)
 

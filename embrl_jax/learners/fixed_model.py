@@ -15,17 +15,18 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from embrl_jax import metrics
 from embrl_jax.filters import online
 from embrl_jax.learners import base
 from embrl_jax.mdp import mdp_from_ssm
 from embrl_jax.ssm import GaussianSSM
-from embrl_jax.task import TaskTrajectory
+from embrl_jax.task import TaskTrajectory, state_terminal
 
 
 def _one_step_error(ssm: GaussianSSM, data: TaskTrajectory) -> jax.Array:
     """The fixed mean map's one-step squared error on ``data``'s states (for the true model: its transition noise)."""
     pred = jax.vmap(jax.vmap(ssm.transition_fn))(data.states[:, :-1], data.actions)
-    return jnp.mean((pred - data.states[:, 1:]) ** 2)
+    return metrics.transition_error(pred, data.states[:, 1:], data.transition_mask)
 
 
 def learner(env, ssm: GaussianSSM, execution: Callable[[GaussianSSM], online.OnlineFilter]) -> base.ModelLearner:
@@ -52,7 +53,8 @@ def learner(env, ssm: GaussianSSM, execution: Callable[[GaussianSSM], online.Onl
         init=lambda key: (),
         step=step,
         reward=lambda state: env.reward,
-        mdp=lambda state: mdp_from_ssm(ssm, env.reward, int(env.horizon), env.action_low, env.action_high),
+        mdp=lambda state: mdp_from_ssm(ssm, env.reward, int(env.horizon), env.action_low, env.action_high,
+                                       state_terminal(env)),
         online_filter=lambda state: execution(ssm),
         model_error=lambda state, data: _one_step_error(ssm, data),
         policy_dim=int(env.state_dim),

@@ -25,8 +25,8 @@ import optax
 from embrl_jax import em, linalg, models
 from embrl_jax.filters import online
 from embrl_jax.learners import base
-from embrl_jax.ssm import GaussianSSM
-from embrl_jax.task import TaskTrajectory, obs_shape
+from embrl_jax.ssm import GaussianSSM, masked_observations
+from embrl_jax.task import TaskTrajectory, ends_early, obs_shape
 
 
 def regression_loss(
@@ -171,7 +171,20 @@ def transition_log_likelihood(dynamics: models.DynamicsParams, inputs: jax.Array
     return jnp.sum(jnp.where(valid, terms, 0.0), axis=-1)
 
 
+def _regressed(inputs_of: Callable[[TaskTrajectory], jax.Array]) -> Callable[[TaskTrajectory], jax.Array]:
+    """``inputs_of`` with the inputs after a step that did not happen missing (NaN): those rows are not data."""
+
+    def inputs(batch: TaskTrajectory) -> jax.Array:
+        if batch.transition_mask is None:
+            return inputs_of(batch)
+        return jax.vmap(masked_observations)(inputs_of(batch), batch.transition_mask)
+
+    return inputs
+
+
 def _heldout_score(inputs_of: Callable[[TaskTrajectory], jax.Array]):
+    inputs_of = _regressed(inputs_of)
+
     def heldout_score(state: em.EMState, data: TaskTrajectory) -> jax.Array:
         return base.finite_mean(transition_log_likelihood(state.dynamics, inputs_of(data), data.actions))
 
@@ -179,6 +192,8 @@ def _heldout_score(inputs_of: Callable[[TaskTrajectory], jax.Array]):
 
 
 def _step(em_config: em.EMConfig, learn_reward: bool, inputs_of: Callable[[TaskTrajectory], jax.Array]):
+    inputs_of = _regressed(inputs_of)
+
     def step(key: jax.Array, state: em.EMState, batch: TaskTrajectory):
         state, info = regression_step(
             key, state, inputs_of(batch), batch.actions, batch.rewards, em_config, learn_reward
@@ -297,6 +312,22 @@ def observation_reward(env) -> base.RewardFn | None:
     return getattr(env, "observation_reward", None)
 
 
+def observation_terminal(env) -> Callable[[jax.Array], jax.Array] | None:
+    """Where episodes end early (``task.ends_early``), their end as a function of one (encoded) observation.
+
+    The task's ``terminal`` where observations are the state (as
+    ``observation_reward``), the task's ``observation_terminal(o) -> ()``
+    where it declares one, else ``None``: an observation-space model then
+    ends its episodes at the horizon only (the end depends on coordinates it
+    does not see), though its data still stop where the real episodes did.
+    """
+    if not ends_early(env):
+        return None
+    if env.obs_dim == env.state_dim and obs_shape(env) == (env.obs_dim,):
+        return env.terminal
+    return getattr(env, "observation_terminal", None)
+
+
 def observation_regression(env, em_config: em.EMConfig) -> base.ModelLearner:
     """Observation regression (OR): the observation is treated as the state.
 
@@ -320,7 +351,7 @@ def observation_regression(env, em_config: em.EMConfig) -> base.ModelLearner:
         init=lambda key: em.em_init(key, env, em_config, state_dim=dim, angle_dims=observation_angle_dims(env)),
         step=_step(em_config, learn_reward, inputs_of),
         reward=reward,
-        mdp=base.gaussian_mdp(env, observation_parts(env), reward),
+        mdp=base.gaussian_mdp(env, observation_parts(env), reward, observation_terminal(env)),
         online_filter=lambda state: online.observations(None if flat else encode),
         model_error=base.state_model_error if is_state else base.no_model_error,
         policy_dim=dim,

@@ -62,6 +62,7 @@ from embrl_jax import em, linalg, models
 from embrl_jax.filters import online
 from embrl_jax.learners import base, regression
 from embrl_jax.mdp import ModelMDP
+from embrl_jax.ssm import masked_observations
 from embrl_jax.task import TaskTrajectory, obs_shape
 
 
@@ -143,6 +144,7 @@ def recurrent_regression_step(
     em_config: em.EMConfig,
     fill: jax.Array,
     learn_reward: bool,
+    transition_mask: jax.Array | None = None,
 ) -> tuple[RORState, base.LearnInfo]:
     """A ROR model-learning step: ``em_iterations * m_steps`` optimizer steps on ``recurrent_regression_loss``.
 
@@ -159,6 +161,9 @@ def recurrent_regression_step(
       em_config: settings.
       fill: ``(O,)`` stand-in for a missing first observation.
       learn_reward: fit the reward model too.
+      transition_mask: optional ``(B, T)`` bool, the steps that happened;
+        the reward model is not fit on the others (the observations after
+        them must be missing, as the learner passes them).
 
     Returns:
       ``(RORState, LearnInfo)``.
@@ -178,7 +183,7 @@ def recurrent_regression_step(
     if learn_reward:
         states = jax.vmap(lambda o, a: mdp_states(params, o, a, fill))(observations, actions)
         reward, reward_opt_state, _ = em.fit_reward(
-            key, state.reward, state.reward_opt_state, states, actions, rewards, config, keep
+            key, state.reward, state.reward_opt_state, states, actions, rewards, config, keep, transition_mask
         )
     dtype = jnp.result_type(params.chol_raw)
     info = base.LearnInfo(
@@ -209,6 +214,7 @@ def recurrent_mdp(
     horizon: int,
     action_low: jax.Array,
     action_high: jax.Array,
+    observation_terminal: Callable[[jax.Array], jax.Array] | None = None,
 ) -> ModelMDP:
     """The MDP of a learned ROR model (see the module docstring); states ``(2 H + O,)``.
 
@@ -218,6 +224,9 @@ def recurrent_mdp(
       init_mean, init_cov: ``(O,)``, ``(O, O)`` moments of the first observation.
       horizon: episode length.
       action_low, action_high: ``(A,)`` bounds.
+      observation_terminal: ``(O,) -> ()`` bool on the state's observation
+        part (``regression.observation_terminal``); None: episodes end at the
+        horizon only.
 
     Returns:
       ``ModelMDP``.
@@ -238,8 +247,9 @@ def recurrent_mdp(
         return state_vector(fns.update(carry, action, sample), sample)
 
     def terminal_fn(x: jax.Array) -> jax.Array:
-        del x  # as OR's MDP: episodes end at the horizon
-        return jnp.asarray(False)
+        if observation_terminal is None:  # as OR's MDP: episodes end at the horizon
+            return jnp.asarray(False)
+        return jnp.asarray(observation_terminal(split_state(x, cell_size)[1]), bool)
 
     return ModelMDP(
         init_fn=init_fn,
@@ -307,6 +317,7 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
     learn_reward = known is None
     cell_size = int(em_config.hidden[0])
     policy_dim = 2 * cell_size + obs_dim
+    terminal = regression.observation_terminal(env)
 
     # Under vmap (seeds) the initializations run one after another: flax's orthogonal
     # initializer of the LSTM runs LAPACK's QR, whose batched CPU kernel deadlocked
@@ -324,16 +335,22 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
         rew_opt = optax.adam(em_config.reward_learning_rate)
         return RORState(params, opt.init(params), reward, rew_opt.init(reward), jnp.zeros((), jnp.int32))
 
-    def step(key: jax.Array, state: RORState, batch: TaskTrajectory):
+    def regressed(batch: TaskTrajectory) -> jax.Array:
+        """The (encoded) observations, missing after a step that did not happen."""
         observations = batch.observations if flat else regression.encode_batch(encode, batch.observations)
+        if batch.transition_mask is None:
+            return observations
+        return jax.vmap(masked_observations)(observations, batch.transition_mask)
+
+    def step(key: jax.Array, state: RORState, batch: TaskTrajectory):
         return recurrent_regression_step(
-            key, state, observations, batch.actions, batch.rewards, em_config, fill, learn_reward
+            key, state, regressed(batch), batch.actions, batch.rewards, em_config, fill, learn_reward,
+            batch.transition_mask,
         )
 
     def heldout_score(state: RORState, data: TaskTrajectory) -> jax.Array:
         """Minus the regression loss on held-out trajectories (ROR's model has no per-trajectory likelihood here)."""
-        observations = data.observations if flat else regression.encode_batch(encode, data.observations)
-        return -recurrent_regression_loss(state.model, observations, data.actions, fill)
+        return -recurrent_regression_loss(state.model, regressed(data), data.actions, fill)
 
     def reward(state: RORState) -> base.RewardFn:
         if learn_reward:
@@ -342,7 +359,8 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
 
     def mdp(state: RORState) -> ModelMDP:
         return recurrent_mdp(
-            state.model, reward(state), parts.init_mean, parts.init_cov, env.horizon, env.action_low, env.action_high
+            state.model, reward(state), parts.init_mean, parts.init_cov, env.horizon, env.action_low, env.action_high,
+            terminal,
         )
 
     return base.ModelLearner(

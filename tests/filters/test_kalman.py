@@ -147,7 +147,7 @@ def test_long_low_noise_float32_is_finite_and_psd():
     obs = states[:, :2] + 1e-2 * jax.random.normal(key_traj, (horizon + 1, 2))
     post = jax.jit(lambda o, a: extended_kalman_smoother(ssm, o, a))(obs, actions)
     filt = jax.jit(lambda o, a: extended_kalman_filter(ssm, o, a))(obs, actions)
-    for arr in (*post, *filt):
+    for arr in jax.tree.leaves((post, filt)):
         assert np.all(np.isfinite(np.asarray(arr))), "non-finite output"
     assert _is_sym_psd(filt.covs, 1e-5)
     assert _is_sym_psd(post.covs, 1e-5)

@@ -128,10 +128,12 @@ from embrl_jax.ssm import (
     GaussianSSM,
     check_ssm,
     check_trajectory,
+    check_transition_mask,
     check_values,
     masked_observation_cov,
     missing_log_norm,
     observation_mask,
+    where_step,
 )
 
 ObservationLogProb = Callable[[jax.Array, Any], jax.Array]
@@ -167,6 +169,10 @@ class ParticleFilterResult(NamedTuple):
     # backward_simulation_smoother uses them in place of f: a result whose particles are replaced
     # must drop them (``_replace(transition_means=None)``).
     transition_means: jax.Array | None = None
+    # (T,) bool, the steps that happened (``transition_mask``; None: all). At a step that did not, the
+    # particles and weights stay, the ancestors are the identity and the increment is 0; the smoothers
+    # keep each path's particle there.
+    transition_mask: jax.Array | None = None
 
 
 # ---------------------------------------------------------------------------
@@ -396,6 +402,20 @@ def _pf_step(
     )
 
 
+def _no_step(belief: ParticleBelief, transition_means) -> _StepOut:
+    """A step that did not happen (``transition_mask``): particles and weights stay, nothing is observed."""
+    num = belief.log_weights.shape[0]
+    return _StepOut(
+        belief,
+        jnp.arange(num, dtype=jnp.int32),
+        jnp.zeros((), belief.log_weights.dtype),
+        resampling_lib.effective_sample_size(belief.log_weights),
+        jnp.asarray(False),
+        jnp.asarray(False),
+        None if transition_means is None else belief.particles,
+    )
+
+
 def _total_log_likelihood(increments: jax.Array) -> jax.Array:
     # -inf (a zero estimate at some step) dominates, also over a +inf step.
     return jnp.where(jnp.any(increments == -jnp.inf), -jnp.inf, jnp.sum(increments))
@@ -417,6 +437,7 @@ def bootstrap_particle_filter(
     outlier_threshold: float | None = None,
     keep_transition_means: bool = False,
     stop_gradient_resampling: bool = True,
+    transition_mask: ArrayLike | None = None,
 ) -> ParticleFilterResult:
     """Runs a bootstrap particle filter over a trajectory (one ``lax.scan``).
 
@@ -452,6 +473,11 @@ def bootstrap_particle_filter(
         ``d log p(o | a) / d theta`` (module docstring, gradients) with the
         same forward pass; False lets gradients flow only through the
         resampled particles, which is biased and does not improve with ``N``.
+      transition_mask: optional ``(T,)`` bool, ``False`` where step ``t``
+        did not happen (an episode that ended, ``embrl_jax.ssm``): the
+        particles and weights stay, ``o_{t+1}`` is ignored, the ancestors are
+        the identity and the increment is 0. The result carries it, so the
+        smoothers honour it too.
 
     Returns:
       ``ParticleFilterResult`` with ``particles (T+1, N, D)``, normalized
@@ -484,6 +510,7 @@ def bootstrap_particle_filter(
     custom = observation_log_prob is not None
     check_trajectory(ssm, observations, actions, check_observation=not custom,
                      allow_infinite=outlier_threshold is not None)
+    transition_mask = check_transition_mask(transition_mask, np.shape(actions)[0])
     dtype = _filter_dtype(ssm, observations, custom)
     ssm = _cast(ssm, dtype, custom)
     observations = jnp.asarray(observations, dtype) if not custom else jnp.asarray(observations)
@@ -498,11 +525,14 @@ def bootstrap_particle_filter(
 
     def _step(belief: ParticleBelief, inputs):
         """Advances the weighted particles from t to t+1."""
-        key_t, action, observation = inputs
+        key_t, action, observation, happened = inputs
         out = _pf_step(key_t, ssm, belief, action, observation, *options)
-        return out.belief, out if keep_transition_means else out._replace(transition_means=None)
+        out = out if keep_transition_means else out._replace(transition_means=None)
+        if happened is not None:
+            out = where_step(happened, out, _no_step(belief, out.transition_means))
+        return out.belief, out
 
-    _, outs = jax.lax.scan(_step, first.belief, (step_keys, actions, observations[1:]))
+    _, outs = jax.lax.scan(_step, first.belief, (step_keys, actions, observations[1:], transition_mask))
     increments = jnp.concatenate([first.log_likelihood[None], outs.log_likelihood])
     gated = jnp.concatenate([first.gated[None], outs.gated])
     return ParticleFilterResult(
@@ -516,6 +546,7 @@ def bootstrap_particle_filter(
         gated=gated,
         num_gated=jnp.sum(gated, dtype=jnp.int32),
         transition_means=outs.transition_means if keep_transition_means else None,
+        transition_mask=transition_mask,
     )
 
 

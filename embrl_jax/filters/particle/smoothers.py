@@ -195,7 +195,7 @@ def backward_simulation_smoother(
 
     def _step(carry: _BackwardCarry, inputs):
         """Draws every sample's s_t given its s_{t+1} from the backward kernel."""
-        key_t, particles_t, log_weights_t, ancestors_t, action, means_t = inputs
+        key_t, particles_t, log_weights_t, ancestors_t, action, means_t, happened = inputs
 
         def means(idx=None):
             """``f(s_t^j, a_t)`` of the particles ``idx`` (all when None): the filter's, or evaluated here."""
@@ -209,11 +209,14 @@ def backward_simulation_smoother(
         else:
             idx = _mcmc_parents(key_t, chol_q, carry.states, ancestors_t[carry.indices], log_weights_t, means,
                                 num_mcmc_steps)
+        if happened is not None:  # no step: the filter's particles stayed, so does every sample
+            idx = jnp.where(happened, idx, carry.indices)
         states = particles_t[idx]
         return _BackwardCarry(states, idx), states
 
     step_keys = jax.random.split(key_steps, actions.shape[0])
-    inputs = (step_keys, particles[:-1], log_weights[:-1], ancestors, actions, stored)
+    mask = getattr(filter_result, "transition_mask", None)
+    inputs = (step_keys, particles[:-1], log_weights[:-1], ancestors, actions, stored, mask)
     _, states = jax.lax.scan(_step, final, inputs, reverse=True)
     trajectories = jnp.concatenate([states, final.states[None]], axis=0)  # (T+1, M, D)
     return jnp.swapaxes(trajectories, 0, 1)
