@@ -18,6 +18,7 @@ brax.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 
 from envs._base import body_velocity_step, rk4
 from envs.diff_drive import DiffDrive
@@ -39,9 +40,29 @@ _REGISTRY: dict[str, type] = {
 }
 
 
+# Tasks built on brax (``envs.brax_interop``, which imports brax when one is made): name -> class path.
+_BRAX: dict[str, str] = {
+    # brax's inverted pendulum with its velocities hidden; episodes end when the pole falls.
+    "brax_inverted_pendulum": "envs.brax_interop:BraxInvertedPendulum",
+}
+
+
 def names() -> tuple[str, ...]:
-    """The registered task names, in registration order."""
+    """The registered native task names, in registration order (the brax tasks: ``brax_names``)."""
     return tuple(_REGISTRY)
+
+
+def brax_names() -> tuple[str, ...]:
+    """The registered tasks built on brax; ``make`` builds them too (it imports brax then)."""
+    return tuple(_BRAX)
+
+
+def _task_class(name: str) -> type:
+    """The task class registered as ``name`` (importing a brax task's module)."""
+    if name in _BRAX:
+        module, attribute = _BRAX[name].split(":")
+        return getattr(importlib.import_module(module), attribute)
+    return _REGISTRY[name]
 
 
 def make(name: str, **overrides):
@@ -59,9 +80,9 @@ def make(name: str, **overrides):
       ValueError: for an unknown name (listing the known ones), an unknown
         override (listing the task's constants) or an invalid value.
     """
-    if name not in _REGISTRY:
-        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(names())}")
-    cls = _REGISTRY[name]
+    if name not in _REGISTRY and name not in _BRAX:
+        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(names() + brax_names())}")
+    cls = _task_class(name)
     fields = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(overrides) - set(fields))
     if unknown:
@@ -79,6 +100,7 @@ __all__ = [
     "OccludedCartpole",
     "Pendulum",
     "TwoLinkArm",
+    "brax_names",
     "make",
     "names",
 ]

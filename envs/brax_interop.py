@@ -313,8 +313,8 @@ class BraxPOMDP:
             raise ValueError(f"BraxPOMDP({self.env_name!r}): {name} must have shape ({size},), got {value.shape}")
         return value
 
-    def transition_mean(self, state: jax.Array, action: jax.Array) -> jax.Array:
-        """``f(s, clip(a))``: one brax step from ``(q, qd)``; ``(D,), (A,) -> (D,)``."""
+    def _brax_step(self, state: jax.Array, action: jax.Array) -> jax.Array:
+        """One brax step from ``(q, qd)`` as brax computes it (non-finite where its physics fails)."""
         state = self._check("state", state, self.state_dim)
         action = jnp.clip(self._check("action", action, self.action_dim), -1.0, 1.0)
         low, high = self._ctrl
@@ -322,6 +322,29 @@ class BraxPOMDP:
         pipeline_state = self._env.pipeline_init(state[: self._nq], state[self._nq :])
         pipeline_state = self._env.pipeline_step(pipeline_state, ctrl)
         return jnp.concatenate([pipeline_state.q, pipeline_state.qd]).astype(state.dtype)
+
+    def physics_valid(self, state: jax.Array, action: jax.Array) -> jax.Array:
+        """Whether one brax step from ``state`` stays in brax's valid regime (a finite result); ``()`` bool.
+
+        brax's physics fails far outside the states its environments end
+        episodes in: driven for long after the pole fell, four episodes of
+        ``inverted_pendulum`` under uniformly random actions (termination
+        off) reached ``|angle|`` up to 4e13 and then NaN. ``transition_mean``
+        keeps the state where this is False.
+        """
+        return jnp.all(jnp.isfinite(self._brax_step(state, action)))
+
+    def transition_mean(self, state: jax.Array, action: jax.Array) -> jax.Array:
+        """``f(s, clip(a))``: one brax step from ``(q, qd)``; ``(D,), (A,) -> (D,)``.
+
+        Where brax's step is not finite (``physics_valid`` False) the state
+        stays as it was: the adapter never makes a non-finite state from a
+        finite one. Episodes that end (``terminal``) are not stepped past their
+        end, so a task's own runs do not meet this.
+        """
+        state = self._check("state", state, self.state_dim)
+        nxt = self._brax_step(state, action)
+        return jnp.where(jnp.all(jnp.isfinite(nxt)), nxt, state)
 
     def init(self, key: jax.Array) -> jax.Array:
         """``s_0 ~ N(init_mean, init_cov)``; ``(D,)``."""
@@ -368,6 +391,35 @@ class BraxPOMDP:
             init_mean=self.init_mean,
             init_cov=self.init_cov,
         )
+
+
+@dataclasses.dataclass(frozen=True)
+class BraxInvertedPendulum(BraxPOMDP):
+    """brax's ``inverted_pendulum`` with its velocities hidden: the suite's brax task (``brax_inverted_pendulum``).
+
+    ``BraxPOMDP("inverted_pendulum", observed=(0, 1))``: the cart position
+    and the hinge angle are observed with ``N(0, 1e-2)`` noise, the two
+    velocities not. The episode ends when the pole leans more than 0.2 rad
+    (brax's termination), and the reward is 1 per step before that, so the
+    return counts the steps the pole stayed up (of ``horizon = 100``).
+    ``observation_terminal`` is the same criterion on the observed angle,
+    for the observation-space baselines.
+    """
+
+    env_name: str = "inverted_pendulum"
+    observed: tuple[int, ...] | None = (0, 1)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.env_name != "inverted_pendulum" or self.observed is None or 1 not in self.observed:
+            raise ValueError(
+                "BraxInvertedPendulum is brax's inverted_pendulum with the hinge angle (coordinate 1) observed; "
+                f"got env_name={self.env_name!r}, observed={self.observed!r}"
+            )
+
+    def observation_terminal(self, observation: jax.Array) -> jax.Array:
+        """brax's termination on the observed hinge angle; ``(O,) -> ()`` bool."""
+        return jnp.abs(observation[self.observed.index(1)]) > 0.2
 
 
 def from_brax(env_name: str, **options) -> BraxPOMDP:

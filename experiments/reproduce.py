@@ -124,6 +124,14 @@ PANELS: dict[str, Panel] = {
             "ek-embrl-2": _KNOWN_Q,
         },
     ),
+    # Not in the paper: a brax task whose episodes end (brax's inverted pendulum with its velocities hidden;
+    # the episode ends when the pole leans past 0.2 rad and the return counts the steps it stayed up). The
+    # shared defaults for every method; true-model (the true model's MDP and filter) is the reference that
+    # knows the model, and DreamerV3 is left out: it does not take tasks whose episodes end yet.
+    "brax_ip": Panel(
+        "brax_inverted_pendulum", "brax inverted pendulum, velocities hidden",
+        ("tsr", "p-embrl", "ek-embrl", "or", "ror", "true-model"),
+    ),
 }
 FIGURES: dict[str, tuple[str, ...]] = {"fig1": ("fig1a", "fig1b", "fig1c", "fig1d", "fig1e")}
 COLORS = {m: f"C{i}" for i, m in enumerate(

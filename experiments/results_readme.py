@@ -48,7 +48,8 @@ from scipy import stats
 
 PANELS = ("fig1a", "fig1b", "fig1c", "fig1d", "fig1e")
 METHODS = ("tsr", "p-embrl", "ek-embrl", "or", "ror", "dreamerv3")
-NAMES = {"tsr": "TSR", "p-embrl": "P-EMBRL", "ek-embrl": "EK-EMBRL", "or": "OR", "ror": "ROR", "dreamerv3": "DreamerV3"}
+NAMES = {"tsr": "TSR", "p-embrl": "P-EMBRL", "ek-embrl": "EK-EMBRL", "or": "OR", "ror": "ROR", "dreamerv3": "DreamerV3",
+         "true-model": "true model"}
 START, END = "<!-- scores:start -->", "<!-- scores:end -->"
 HEADER = (
     "# Results\n\n"
@@ -145,6 +146,14 @@ def panel_section(folder: str, name: str) -> list[str]:
     lines = [f"### [{name}]({name}/) — {', '.join(tasks)}", ""]
     if random is not None:
         lines += [f"Random policy's return: {_f(float(random))}.", ""]
+    reference = os.path.join(folder, "reference.json")
+    if os.path.isfile(reference):  # a controller that knows the model (experiments.lqr_reference)
+        ref = _json(reference)
+        lines += [
+            f"A controller that knows the model ({ref['controller']}): return {_f(ref['ekf']['return_mean'])} "
+            f"through an EKF on the true model, {_f(ref['state']['return_mean'])} on the true state "
+            f"({ref['ekf']['episodes']} episodes; `{ref['command']}`, commit {ref['commit']}).", "",
+        ]
     lines += _provenance(setup, commits, machines)
     lines += [
         "| method | seeds | final return | IQM | median | min | max | normalized [95%] | wall | commits |",
@@ -240,7 +249,7 @@ def _group(name: str) -> str:
     for record, _, _ in RECORDS:
         if name.split("/")[0] == record:
             return record
-    return "current" if name in PANELS + ("fig1f", "table3") else "other"
+    return "current" if name in PANELS + ("fig1f", "table3", "brax_ip") else "other"
 
 
 def results_markdown(results: str) -> str:

@@ -61,6 +61,7 @@ def _envs() -> int:
         env = envs.make(name)
         dims = f"{env.state_dim:5d} {env.obs_dim:5d} {env.action_dim:6d} {env.horizon:7d}"
         print(f"{name:20s} {dims}  {env.reward_known}")
+    print(f"on brax (episodes end when the task says; made with brax): {', '.join(envs.brax_names())}")
     return 0
 
 

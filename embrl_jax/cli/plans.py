@@ -51,8 +51,8 @@ def resolve_fresh(args):
     from embrl_jax.train import make_trainer
 
     env_name = args.env or "pendulum"
-    if env_name not in envs.names():
-        raise RunError(f"unknown task {env_name!r}; known tasks: {', '.join(envs.names())}")
+    if env_name not in envs.names() + envs.brax_names():
+        raise RunError(f"unknown task {env_name!r}; known tasks: {', '.join(envs.names() + envs.brax_names())}")
     method = getattr(args, "method", None) or TrainConfig().method
     if method not in METHODS:
         raise RunError(f"unknown method {method!r}; known methods: {', '.join(METHODS)}")

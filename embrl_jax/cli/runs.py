@@ -132,8 +132,8 @@ def make_env(env_name: str, constants: dict):
     """The task with its constants (JSON lists become tuples); ValueError from ``envs.make``."""
     import envs
 
-    if env_name not in envs.names():
-        raise RunError(f"unknown task {env_name!r}; known tasks: {', '.join(envs.names())}")
+    if env_name not in envs.names() + envs.brax_names():
+        raise RunError(f"unknown task {env_name!r}; known tasks: {', '.join(envs.names() + envs.brax_names())}")
     hints = env_field_types(env_name)
     return envs.make(env_name, **{k: from_json(v, hints.get(k)) for k, v in constants.items()})
 

@@ -15,7 +15,7 @@ from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
 import envs
 from embrl_jax.rollout import rollout
-from embrl_jax.task import POMDP, check_task
+from embrl_jax.task import POMDP, check_task, ends_early
 from envs.brax_interop import BraxEnv, from_brax
 
 
@@ -70,8 +70,44 @@ def test_inverted_pendulum_as_pomdp_rolls_out():
 
     traj = jax.tree.map(np.asarray, run(jax.random.PRNGKey(0)))
     assert traj.states.shape == (4, 4) and traj.observations.shape == (4, 2) and traj.rewards.shape == (3,)
-    assert np.all(np.isfinite(traj.states)) and np.all(np.isfinite(traj.observations))
-    np.testing.assert_array_equal(traj.rewards, (np.abs(traj.states[1:, 1]) <= 0.2).astype(np.float32))
+    seen = np.concatenate([[True], traj.transition_mask])  # the episode ends once the pole leans past 0.2 rad
+    assert np.all(np.isfinite(traj.states)) and np.all(np.isfinite(traj.observations[seen]))
+    np.testing.assert_array_equal(traj.rewards[traj.transition_mask],
+                                  (np.abs(traj.states[1:, 1])[traj.transition_mask] <= 0.2).astype(np.float32))
+    np.testing.assert_array_equal(traj.rewards[~traj.transition_mask], 0.0)
+    assert np.all(np.isnan(traj.observations[~seen]))
+
+
+def test_the_suites_brax_task_is_registered_and_ends_when_the_pole_falls():
+    assert envs.brax_names() == ("brax_inverted_pendulum",) and "brax_inverted_pendulum" not in envs.names()
+    task = envs.make("brax_inverted_pendulum", horizon=20)
+    assert (task.env_name, task.observed, task.horizon) == ("inverted_pendulum", (0, 1), 20)
+    assert ends_early(task) and task == envs.make("brax_inverted_pendulum", horizon=20)
+    # The same end on the observed angle, for the observation-space baselines.
+    assert task.observation_terminal(jnp.array([0.0, 0.21])) and not task.observation_terminal(jnp.array([5.0, 0.1]))
+    with pytest.raises(ValueError, match="hinge angle"):
+        envs.make("brax_inverted_pendulum", observed=(0, 2))
+    with pytest.raises(ValueError, match="unknown task 'brax_cartpole'.*brax_inverted_pendulum"):
+        envs.make("brax_cartpole")
+
+
+@pytest.mark.slow
+def test_inverted_pendulum_stepped_past_its_fall_stays_finite():
+    # Termination off and random actions for 100 steps: brax's physics leaves its valid regime.
+    task = from_brax("inverted_pendulum", observed=(0, 1), terminal_fn=lambda s: jnp.zeros((), bool))
+    low, high = task.action_low, task.action_high
+
+    @jax.jit
+    def run(key):
+        """Four random-action episodes, and whether each step of theirs stayed in brax's valid regime."""
+        policy = lambda k, o, t: jax.random.uniform(k, low.shape, minval=low, maxval=high)
+        traj = jax.vmap(lambda k: rollout(k, task, policy))(jax.random.split(key, 4))
+        valid = jax.vmap(jax.vmap(task.physics_valid))(traj.states[:, :-1], traj.actions)
+        return traj.states, valid
+
+    states, valid = jax.tree.map(np.asarray, run(jax.random.PRNGKey(1)))
+    assert np.all(np.isfinite(states))
+    assert not np.all(valid), "no step left the valid regime: the guard went untested"
 
 
 @pytest.mark.slow
