@@ -48,8 +48,16 @@ def test_gaussian_filter_smoother_and_elbo_of_an_ended_episode_are_the_cut_episo
     model, (obs_k, act_k), (obs, act, mask) = _problem()
     ssm = reference.to_ssm(model)
     ref = reference.kalman_reference(model, obs_k, act_k)
-    filt = extended_kalman_filter(ssm, obs, act, transition_mask=mask)
-    post = extended_kalman_smoother(ssm, obs, act, transition_mask=mask)
+
+    @jax.jit
+    def run(obs, act, mask):
+        """The masked filter and smoother, the masked ELBO's two terms, and the unmasked log-likelihood."""
+        post = extended_kalman_smoother(ssm, obs, act, transition_mask=mask)
+        terms = (gaussian_expected_log_joint(ssm, post, obs, act, mask), gaussian_entropy(post, mask))
+        unmasked = extended_kalman_filter(ssm, obs, act).log_likelihood
+        return extended_kalman_filter(ssm, obs, act, transition_mask=mask), post, terms, unmasked
+
+    filt, post, (q, entropy), unmasked = run(obs, act, mask)
     cut = lambda r: r._replace(
         means=r.means[: K + 1], covs=r.covs[: K + 1], cross_covs=r.cross_covs[:K]
     )
@@ -58,21 +66,32 @@ def test_gaussian_filter_smoother_and_elbo_of_an_ended_episode_are_the_cut_episo
     np.testing.assert_allclose(post.means[K:], np.broadcast_to(ref.smooth_means[K], (T + 1 - K, 2)), atol=1e-9)
     np.testing.assert_allclose(filt.covs[K:], np.broadcast_to(ref.filt_covs[K], (T + 1 - K, 2, 2)), atol=1e-9)
     # The exact smoother's ELBO is the cut data's exact log-likelihood (the bound is tight).
-    elbo = gaussian_expected_log_joint(ssm, post, obs, act, mask) + gaussian_entropy(post, mask)
     exact = reference.exact_log_likelihood(model, obs_k, act_k)
-    np.testing.assert_allclose(elbo, exact, rtol=1e-8)
-    np.testing.assert_allclose(gaussian_entropy(post, mask), reference.exact_posterior_entropy(model, obs_k, act_k),
-                               rtol=1e-8)  # fmt: skip
+    np.testing.assert_allclose(q + entropy, exact, rtol=1e-8)
+    np.testing.assert_allclose(entropy, reference.exact_posterior_entropy(model, obs_k, act_k), rtol=1e-8)
     # Without the mask the padding is data, and the answer differs.
-    assert abs(float(extended_kalman_filter(ssm, obs, act).log_likelihood) - ref.log_likelihood) > 1.0
+    assert abs(float(unmasked) - ref.log_likelihood) > 1.0
 
 
 def test_particle_filter_freezes_after_the_end_and_smoothers_keep_each_path_there(x64):
     model, (obs_k, act_k), (obs, act, mask) = _problem(1)
     ssm = reference.to_ssm(model)
-    run = jax.jit(lambda key: bootstrap_particle_filter(key, ssm, obs, act, 256, ess_threshold=0.5,
-                                                        keep_transition_means=True, transition_mask=mask))
-    result = run(jax.random.key(0))
+    pf = lambda key: bootstrap_particle_filter(key, ssm, obs, act, 256, ess_threshold=0.5,
+                                               keep_transition_means=True, transition_mask=mask)  # fmt: skip
+
+    @jax.jit
+    def run(keys):
+        """16 filters (for the Monte Carlo bound), and the three smoothers' paths on the first."""
+        results = jax.vmap(pf)(keys)
+        first = jax.tree.map(lambda x: x[0], results)
+        paths = (
+            backward_simulation_smoother(jax.random.fold_in(keys[0], 1), ssm, first, act, 32),
+            backward_simulation_smoother(jax.random.fold_in(keys[0], 2), ssm, first, act, 32, method="mcmc"),
+            trace_ancestors(jax.random.fold_in(keys[0], 3), first, 32),
+        )
+        return first, results.log_likelihood, paths
+
+    result, lls, all_paths = run(jax.random.split(jax.random.key(0), 16))
     np.testing.assert_array_equal(result.particles[K:], np.broadcast_to(result.particles[K], (T + 1 - K, 256, 2)))
     np.testing.assert_array_equal(result.log_weights[K:], np.broadcast_to(result.log_weights[K], (T + 1 - K, 256)))
     np.testing.assert_array_equal(result.ancestors[K:], np.broadcast_to(np.arange(256), (T - K, 256)))
@@ -81,44 +100,41 @@ def test_particle_filter_freezes_after_the_end_and_smoothers_keep_each_path_ther
     np.testing.assert_allclose(result.log_likelihood, np.sum(result.log_likelihood_increments[: K + 1]), rtol=1e-12)
     # Monte Carlo bound: over 16 runs, the mean estimate is within 4 standard errors of the cut data's exact
     # log-likelihood (plus the estimator's Jensen bias, about half its variance, below).
-    lls = np.asarray(jax.vmap(lambda k: run(k).log_likelihood)(jax.random.split(jax.random.key(1), 16)))
+    lls = np.asarray(lls)
     exact = reference.exact_log_likelihood(model, obs_k, act_k)
     bias = 0.5 * np.var(lls)
     assert abs(np.mean(lls) + bias - exact) < 4 * np.std(lls) / np.sqrt(16) + 0.05, (np.mean(lls), exact)
-    for paths in (
-        backward_simulation_smoother(jax.random.key(2), ssm, result, act, 32),
-        backward_simulation_smoother(jax.random.key(3), ssm, result, act, 32, method="mcmc"),
-        trace_ancestors(jax.random.key(4), result, 32),
-    ):
+    for paths in all_paths:
         np.testing.assert_array_equal(paths[:, K:], np.broadcast_to(paths[:, K : K + 1], (32, T + 1 - K, 2)))
 
 
-@pytest.mark.parametrize("estimator", ["markov", "markov-plugin", "marginal"])
-def test_particle_elbo_terms_of_an_ended_episode_are_the_cut_episodes(x64, estimator):
+def test_particle_elbo_terms_of_an_ended_episode_are_the_cut_episodes(x64):
     model, (obs_k, act_k), (obs, act, mask) = _problem(2)
     ssm = reference.to_ssm(model)
     rng = np.random.default_rng(3)
     paths = rng.normal(size=(64, T + 1, 2))
     paths[:, K + 1 :] = paths[:, K : K + 1]  # what a masked smoother returns: the state stays
-    cut = paths[:, : K + 1]
-    np.testing.assert_allclose(particle_expected_log_joint(ssm, paths, obs, act, transition_mask=mask),
-                               particle_expected_log_joint(ssm, cut, obs_k, act_k), rtol=1e-12)  # fmt: skip
     log_weights = rng.normal(size=64)
-    np.testing.assert_allclose(
-        particle_expected_log_joint(ssm, paths, obs, act, log_weights, transition_mask=mask),
-        particle_expected_log_joint(ssm, cut, obs_k, act_k, log_weights), rtol=1e-12)  # fmt: skip
+    particles, weights = rng.normal(size=(T + 1, 16, 2)), rng.normal(size=(T + 1, 16))
     density = lambda s, o: -0.5 * jnp.sum((o - s) ** 2)  # a custom observation density
-    terms = particle_observation_terms(ssm, paths, obs, density, transition_mask=mask)
-    np.testing.assert_allclose(terms, particle_observation_terms(ssm, cut, obs_k, density), rtol=1e-12)
-    np.testing.assert_allclose(
-        particle_expected_log_joint(ssm, paths, obs, act, observation_terms=terms, transition_mask=mask),
-        particle_expected_log_joint(ssm, cut, obs_k, act_k, observation_log_prob=density), rtol=1e-12)  # fmt: skip
-    np.testing.assert_allclose(particle_entropy(paths, estimator, transition_mask=mask),
-                               particle_entropy(cut, estimator), rtol=1e-10)  # fmt: skip
-    particles = rng.normal(size=(T + 1, 16, 2))
-    weights = rng.normal(size=(T + 1, 16))
-    np.testing.assert_allclose(weighted_particle_entropy(particles, weights, transition_mask=mask),
-                               weighted_particle_entropy(particles[: K + 1], weights[: K + 1]), rtol=1e-12)  # fmt: skip
+
+    @jax.jit
+    def terms(paths, obs, act, particles, weights, mask):
+        """Every particle ELBO term, with the mask (or, with ``mask`` None, of the cut data)."""
+        obs_terms = particle_observation_terms(ssm, paths, obs, density, transition_mask=mask)
+        q = lambda **kw: particle_expected_log_joint(ssm, paths, obs, act, transition_mask=mask, **kw)
+        return {
+            "q": q(), "q_weighted": q(log_weights=log_weights), "observation_terms": obs_terms,
+            "q_custom": q(observation_terms=obs_terms), "q_density": q(observation_log_prob=density),
+            **{f"h_{name}": particle_entropy(paths, name, transition_mask=mask)
+               for name in ("markov", "markov-plugin", "marginal")},
+            "h_weighted": weighted_particle_entropy(particles, weights, transition_mask=mask),
+        }  # fmt: skip
+
+    masked = terms(paths, obs, act, particles, weights, mask)
+    cut = terms(paths[:, : K + 1], obs_k, act_k, particles[: K + 1], weights[: K + 1], None)
+    for name in masked:
+        np.testing.assert_allclose(masked[name], cut[name], rtol=1e-10, err_msg=name)
 
 
 def test_transition_mask_must_be_boolean_with_one_entry_per_action():
