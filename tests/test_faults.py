@@ -183,7 +183,7 @@ def test_gate_keeps_p_embrl_learning_through_glitches():
 
 def _without(batch, index):
     keep = np.arange(batch.actions.shape[0]) != index
-    return em.Batch(*(x[keep] for x in batch))
+    return jax.tree.map(lambda x: x[keep], batch)
 
 
 INF_BATCH = CLEAN._replace(observations=CLEAN.observations.at[1, 7, 0].set(jnp.inf))
