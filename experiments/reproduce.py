@@ -127,7 +127,8 @@ PANELS: dict[str, Panel] = {
     # Not in the paper: a brax task whose episodes end (brax's inverted pendulum with its velocities hidden;
     # the episode ends when the pole leans past 0.2 rad and the return counts the steps it stayed up). The
     # shared defaults for every method; true-model (the true model's MDP and filter) is the reference that
-    # knows the model, and DreamerV3 is left out: it does not take tasks whose episodes end yet.
+    # knows the model. DreamerV3 is not in it: it took tasks whose episodes end only after these runs (its
+    # Fig. 1 runs cost 45-100 minutes a panel on 2 cores); add it here when it is run.
     "brax_ip": Panel(
         "brax_inverted_pendulum", "brax inverted pendulum, velocities hidden",
         ("tsr", "p-embrl", "ek-embrl", "or", "ror", "true-model"),

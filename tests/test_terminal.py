@@ -15,6 +15,7 @@ import pytest
 
 import envs
 from embrl_jax import rollout, task
+from embrl_jax.dreamer import tiny_config
 from embrl_jax.filters import online
 from embrl_jax.train import make_train
 from tests.configs import TINY
@@ -144,16 +145,16 @@ def test_the_reward_model_is_not_fit_on_masked_steps(ended_batch):
 def test_every_method_trains_on_a_task_whose_episodes_end():
     env = FallingPendulum(horizon=SHORT, limit=LIMIT)
     per_step = TINY.trajectories_per_step * SHORT
-    for method in (*LEARNED, "true-model"):
-        train = make_train(env, dataclasses.replace(TINY, method=method))
+    for method in (*LEARNED, "true-model", "dreamerv3"):
+        train = make_train(env, dataclasses.replace(TINY, method=method, dreamer=tiny_config()))
         state, metrics = jax.jit(jax.vmap(train))(jax.random.split(jax.random.key(0), 2))
-        state_space = method not in ("or", "ror")
+        state_space = method not in ("or", "ror", "dreamerv3")
         must_be_finite = ["eval_return", "ppo_return", "action_std", "eval_abs_action", "eval_saturation"]
         if state_space or method == "or":  # the pendulum's observations are its state
             must_be_finite += ["model_error", "heldout_model_error"]
         if state_space:
             must_be_finite += ["estimation_error"]
-        if method in ("p-embrl", "ek-embrl"):
+        if method in ("p-embrl", "ek-embrl", "dreamerv3"):  # DreamerV3's: minus its world-model loss
             must_be_finite += ["elbo"]
         for name in must_be_finite:
             assert np.all(np.isfinite(getattr(metrics, name))), (method, name, getattr(metrics, name))
@@ -162,6 +163,7 @@ def test_every_method_trains_on_a_task_whose_episodes_end():
         np.testing.assert_array_equal(state.env_steps, steps[:, -1])
 
 
-def test_dreamer_refuses_a_task_whose_episodes_end():
-    with pytest.raises(ValueError, match="does not support tasks whose episodes end early"):
-        make_train(FallingPendulum(horizon=SHORT, limit=LIMIT), dataclasses.replace(TINY, method="dreamerv3"))
+def test_dreamer_replays_whole_episodes_only_where_they_run_the_full_horizon():
+    config = dataclasses.replace(TINY, method="dreamerv3", dreamer=tiny_config(replay="episodes"))
+    with pytest.raises(ValueError, match="replay='episodes' needs episodes of the full horizon"):
+        make_train(FallingPendulum(horizon=SHORT, limit=LIMIT), config)

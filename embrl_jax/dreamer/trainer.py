@@ -59,6 +59,8 @@ class Episode(NamedTuple):
     observations: jax.Array  # (T+1, O)
     actions: jax.Array  # (T, A) the actor's actions (sampled, then clipped to [-1, 1])
     rewards: jax.Array  # (T,) r(s_t, a_t, s_{t+1})
+    # (T,) bool, the steps that happened, where the task's episodes end early (``embrl_jax.task``); else None
+    transition_mask: jax.Array | None = None
 
 
 class DreamerState(NamedTuple):
@@ -151,7 +153,7 @@ def run_episode(
     ex = run_policy(key, env, policy, rssm_filter(params, env, config))
     low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
     actions = jnp.clip(jax.vmap(lambda a: _to_unit(a, low, high))(ex.actions), -1.0, 1.0)
-    return Episode(ex.observations, actions, ex.rewards), ex.states
+    return Episode(ex.observations, actions, ex.rewards, ex.transition_mask), ex.states
 
 
 def sample_steps(
@@ -162,12 +164,18 @@ def sample_steps(
     A sequence starts at a uniformly random step of a uniformly random
     filled slot and runs on through the next slots (``is_first`` marks each
     episode start inside it); its first step is flagged ``is_first`` too, so
-    that the filter starts from the zero state.
+    that the filter starts from the zero state. Episodes that ended early
+    (a ``transition_mask``) are cut at their end: the steps after it are
+    skipped, the last state is ``is_last`` and ``is_terminal``, and a
+    sequence starts at a uniformly random step among the stored ones
+    (``_ended_positions``).
 
     Returns:
       ``Steps`` with leaves ``(batch_size, length, ...)``.
     """
     data: Episode = buffer.data
+    if data.transition_mask is not None:
+        return _sample_ended_steps(key, buffer, batch_size, length)
     per_episode = data.observations.shape[1]
     size = jnp.maximum(buffer.size, 1)
     key_episode, key_offset = jax.random.split(key)
@@ -189,6 +197,31 @@ def sample_steps(
         is_first=(position == 0) | start,
         is_last=position == per_episode - 1,
         is_terminal=jnp.zeros((batch_size, length), bool),
+    )
+
+
+def _sample_ended_steps(key: jax.Array, buffer: replay.ReplayBuffer, batch_size: int, length: int):
+    """``sample_steps`` over episodes that may have ended early: their stored steps laid end to end."""
+    data: Episode = buffer.data
+    capacity, horizon = data.transition_mask.shape
+    filled = jnp.arange(capacity) < buffer.size
+    states = jnp.where(filled, jnp.sum(data.transition_mask, axis=1, dtype=jnp.int32) + 1, 0)  # (C,) s_0..s_k
+    ends = jnp.cumsum(states)  # the flat index one past each slot's last state
+    total = jnp.maximum(ends[-1], 1)
+    start = jax.random.randint(key, (batch_size,), 0, total)
+    flat = (start[:, None] + jnp.arange(length)[None, :]) % total
+    episode = jnp.minimum(jnp.searchsorted(ends, flat, side="right"), capacity - 1)
+    position = flat - (ends[episode] - states[episode])
+    before = jnp.maximum(position - 1, 0)
+    started = position > 0
+    last = position == states[episode] - 1
+    return dreamer_agent.Steps(
+        observation=data.observations[episode, position],
+        prev_action=jnp.where(started[..., None], data.actions[episode, before], 0.0),
+        reward=jnp.where(started, data.rewards[episode, before], 0.0),
+        is_first=(position == 0) | (jnp.arange(length) == 0)[None, :],
+        is_last=last,
+        is_terminal=last & (states[episode] - 1 < horizon),  # ended by the task, not by the time limit
     )
 
 
@@ -262,7 +295,7 @@ def _outer_step_metrics(env, env_steps, infos: dreamer_agent.LossInfo, count, ma
     returns = evals.rewards.sum(-1)
     nan = jnp.full((), jnp.nan, returns.dtype)
     low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
-    abs_action, saturation = action_diagnostics(env, _from_unit(evals.actions, low, high))
+    abs_action, saturation = action_diagnostics(env, _from_unit(evals.actions, low, high), evals.transition_mask)
     return Metrics(
         env_steps=env_steps,
         eval_return=returns.mean(),
@@ -300,9 +333,9 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
 
     Raises:
       ValueError: when ``env`` does not implement the task protocol, its
-        observations are not vectors, its episodes end early
-        (``task.ends_early``: its replay does not yet cut sequences at an
-        episode's end), or ``config`` is not a ``DreamerConfig``.
+        observations are not vectors, its episodes end early with
+        ``config.replay="episodes"`` (``"chunks"`` cuts them at their end),
+        or ``config`` is not a ``DreamerConfig``.
 
     >>> import jax, envs
     >>> from embrl_jax.dreamer import make_dreamer_trainer, tiny_config
@@ -320,10 +353,11 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
     shape = obs_shape(env)
     if len(shape) != 1:
         raise ValueError(f"DreamerV3 here needs vector observations (O,), got observation shape {shape}")
-    if ends_early(env):
+    ends = ends_early(env)
+    if ends and config.replay == "episodes":
         raise ValueError(
-            f"DreamerV3 here does not support tasks whose episodes end early ({type(env).__name__}.terminal "
-            "depends on the state): its replay would train on the steps after an episode ended"
+            f"DreamerConfig.replay='episodes' needs episodes of the full horizon; {type(env).__name__}'s end "
+            "early (its terminal depends on the state): use replay='chunks', which cuts them at their end"
         )
     obs_dim, action_dim, horizon = shape[0], int(env.action_dim), int(env.horizon)
     env_steps_per_outer_step = config.trajectories_per_step * horizon
@@ -339,6 +373,7 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
             jax.ShapeDtypeStruct((horizon + 1, obs_dim), dtype),
             jax.ShapeDtypeStruct((horizon, action_dim), dtype),
             jax.ShapeDtypeStruct((horizon,), dtype),
+            jax.ShapeDtypeStruct((horizon,), bool) if ends else None,
         )
         buffer = replay.buffer_init(example, config.buffer_capacity)
         zero = jnp.zeros((), jnp.int32)
@@ -358,7 +393,8 @@ def make_dreamer_trainer(env: Any, config: DreamerConfig) -> DreamerTrainer:
         collect_keys = jax.random.split(key_collect, config.trajectories_per_step)
         episodes, _ = jax.vmap(lambda k: run_episode(k, state.agent.params, env, config, True))(collect_keys)
         buffer = replay.buffer_add(state.buffer, episodes)
-        env_steps = state.env_steps + env_steps_per_outer_step
+        taken = jnp.sum(episodes.transition_mask, dtype=jnp.int32) if ends else env_steps_per_outer_step
+        env_steps = state.env_steps + taken
         due = jnp.floor(env_steps.astype(jnp.float32) * updates_per_env_step + 1e-4).astype(jnp.int32)
         count = jnp.clip(due - state.updates, 0, max_updates)
 

@@ -170,6 +170,38 @@ def test_sample_steps_runs_on_into_the_next_episode_with_the_replay_layout():
     assert np.any(first[:, 1:]), "some sequence should cross an episode boundary"
 
 
+def test_sample_steps_skips_what_follows_an_episodes_end_and_marks_it_terminal():
+    horizon, length = 4, 9
+    lengths = np.array([2, 4, 1])  # steps each episode ran: the first and the third ended early
+    buffer = _numbered_episodes(horizon, 3, capacity=4)
+    mask = np.arange(horizon)[None, :] < lengths[:, None]
+    data = jax.tree.map(lambda x: x[:3], buffer.data)
+    data = data._replace(
+        observations=jnp.where(np.concatenate([np.ones((3, 1), bool), mask], 1)[..., None], data.observations,
+                               jnp.nan),  # what a rollout stores after the end
+        transition_mask=jnp.asarray(mask),
+    )
+    ended = replay.buffer_add(
+        replay.buffer_init(jax.tree.map(lambda x: x[0], data), capacity=4), data
+    )  # one slot stays empty
+    steps = jax.jit(sample_steps, static_argnums=(2, 3))(jax.random.PRNGKey(1), ended, 32, length)
+    assert np.all(np.isfinite(steps.observation)), "a step after an episode's end was replayed"
+    episode = np.asarray(steps.observation[..., 0]).astype(int)
+    position = np.asarray(steps.observation[..., 1]).astype(int)
+    assert np.all(position <= lengths[episode])
+    # The stored steps laid end to end: s_0..s_k of slot 0, then slot 1's, then slot 2's, wrapping.
+    offsets = np.concatenate([[0], np.cumsum(lengths + 1)])
+    flat = offsets[episode] + position
+    np.testing.assert_array_equal(np.diff(flat, axis=1) % offsets[-1], 1)
+    last = position == lengths[episode]
+    np.testing.assert_array_equal(steps.is_last, last)
+    np.testing.assert_array_equal(steps.is_terminal, last & (lengths[episode] < horizon))
+    np.testing.assert_array_equal(steps.is_first, (position == 0) | (np.arange(length) == 0)[None, :])
+    started = position > 0
+    np.testing.assert_array_equal(steps.reward, np.where(started, 100 * episode + position - 1, 0))
+    assert np.any(steps.is_terminal) and np.any(last & ~steps.is_terminal)
+
+
 def test_episode_replay_starts_every_sequence_at_a_true_episode_start():
     horizon, num_episodes = 3, 3
     buffer = _numbered_episodes(horizon, num_episodes, capacity=5)
