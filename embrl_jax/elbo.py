@@ -94,11 +94,6 @@ def _masked_sum(values: jax.Array, transition_mask: jax.Array | None) -> jax.Arr
     return jnp.sum(jnp.where(transition_mask, values, jnp.zeros_like(values)))
 
 
-def _num_steps(num: int, transition_mask: jax.Array | None):
-    """The number of steps that happened: ``num`` without a mask."""
-    return num if transition_mask is None else jnp.sum(transition_mask)
-
-
 def gaussian_expected_log_joint(
     ssm: GaussianSSM,
     posterior,
@@ -420,7 +415,7 @@ def _markov_entropy(covs, cross, num_samples: int | None = None, transition_mask
     whitened = linalg.solve_lower(chol, jnp.swapaxes(cross, -1, -2))  # L_t^{-1} C_t^T
     cond = linalg.symmetrize(covs[1:] - linalg.mm(jnp.swapaxes(whitened, -1, -2), whitened))
     const = 0.5 * dim * (1.0 + _LOG_2PI)
-    steps = _num_steps(cross.shape[0], transition_mask)
+    steps = cross.shape[0] if transition_mask is None else jnp.sum(transition_mask)  # the steps that happened
     log_dets = linalg.log_det(_jittered(covs[:1]))[0] + _masked_sum(linalg.log_det(_jittered(cond)), transition_mask)
     entropy = const * (1 + steps) + 0.5 * log_dets
     if num_samples is None or num_samples <= 2 * dim:

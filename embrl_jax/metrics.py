@@ -73,13 +73,6 @@ def step_mean(values: jax.Array, mask: jax.Array | None = None) -> jax.Array:
     return total / jnp.sum(mask).astype(values.dtype)
 
 
-def reached(transition_mask: jax.Array | None) -> jax.Array | None:
-    """``(..., T+1)`` bool, the states an episode reached: ``s_0`` and each ``s_{t+1}`` whose step happened."""
-    if transition_mask is None:
-        return None
-    return jnp.concatenate([jnp.ones(transition_mask.shape[:-1] + (1,), bool), transition_mask], axis=-1)
-
-
 def action_diagnostics(env, actions: jax.Array, transition_mask: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """``(mean |a|, fraction of action entries at a bound)`` of applied (clipped) actions ``(..., A)`` on ``env``.
 

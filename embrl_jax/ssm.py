@@ -253,11 +253,18 @@ def where_step(happened: jax.Array, new, old):
     return jax.tree.map(lambda n, o: jnp.where(happened, n, o), new, old)
 
 
+def reached(transition_mask: jax.Array | None) -> jax.Array | None:
+    """``(..., T+1)`` bool, the states an episode reached: ``s_0`` and each ``s_{t+1}`` whose step happened."""
+    if transition_mask is None:
+        return None
+    return jnp.concatenate([jnp.ones(transition_mask.shape[:-1] + (1,), bool), transition_mask], axis=-1)
+
+
 def masked_observations(observations: jax.Array, transition_mask: jax.Array | None) -> jax.Array:
     """``observations (T+1, ...)`` with ``o_{t+1}`` set to NaN (missing) where step ``t`` did not happen."""
     if transition_mask is None:
         return observations
-    seen = jnp.concatenate([jnp.ones((1,), bool), transition_mask])
+    seen = reached(transition_mask)
     return jnp.where(seen.reshape((-1,) + (1,) * (observations.ndim - 1)), observations, jnp.nan)
 
 

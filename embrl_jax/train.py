@@ -35,8 +35,9 @@ from embrl_jax.config import EXECUTION_FILTERS, POLICY_UPDATES, PRIOR_STEPS, Tra
 from embrl_jax.em import keep_finite
 from embrl_jax.learners import TRAINERS, ModelLearner, make_learner
 from embrl_jax.learners.base import LearnInfo
-from embrl_jax.metrics import Metrics, action_diagnostics, reached, step_mean
+from embrl_jax.metrics import Metrics, action_diagnostics, step_mean
 from embrl_jax.rollout import Execution, explore, run_policy
+from embrl_jax.ssm import reached
 
 
 class TrainState(NamedTuple):

@@ -167,8 +167,7 @@ def sample_steps(
     that the filter starts from the zero state. Episodes that ended early
     (a ``transition_mask``) are cut at their end: the steps after it are
     skipped, the last state is ``is_last`` and ``is_terminal``, and a
-    sequence starts at a uniformly random step among the stored ones
-    (``_ended_positions``).
+    sequence starts at a uniformly random step among the stored ones.
 
     Returns:
       ``Steps`` with leaves ``(batch_size, length, ...)``.
@@ -184,20 +183,7 @@ def sample_steps(
     flat = offset[:, None] + jnp.arange(length)[None, :]
     episode = (first_episode[:, None] + flat // per_episode) % size
     position = flat % per_episode
-    # Step t holds a_{t-1} and r_{t-1} (zero at an episode's start).
-    before = jnp.maximum(position - 1, 0)
-    started = position > 0
-    prev_action = jnp.where(started[..., None], data.actions[episode, before], 0.0)
-    reward = jnp.where(started, data.rewards[episode, before], 0.0)
-    start = jnp.broadcast_to(jnp.asarray(np.arange(length) == 0)[None, :], (batch_size, length))
-    return dreamer_agent.Steps(
-        observation=data.observations[episode, position],
-        prev_action=prev_action,
-        reward=reward,
-        is_first=(position == 0) | start,
-        is_last=position == per_episode - 1,
-        is_terminal=jnp.zeros((batch_size, length), bool),
-    )
+    return _steps_at(data, episode, position, position == per_episode - 1, jnp.zeros((batch_size, length), bool))
 
 
 def _sample_ended_steps(key: jax.Array, buffer: replay.ReplayBuffer, batch_size: int, length: int):
@@ -212,16 +198,26 @@ def _sample_ended_steps(key: jax.Array, buffer: replay.ReplayBuffer, batch_size:
     flat = (start[:, None] + jnp.arange(length)[None, :]) % total
     episode = jnp.minimum(jnp.searchsorted(ends, flat, side="right"), capacity - 1)
     position = flat - (ends[episode] - states[episode])
+    last = position == states[episode] - 1
+    # Ended by the task, not by the time limit (an end at step T reads as the time limit).
+    return _steps_at(data, episode, position, last, last & (states[episode] - 1 < horizon))
+
+
+def _steps_at(data: Episode, episode: jax.Array, position: jax.Array, is_last, is_terminal) -> dreamer_agent.Steps:
+    """The replayed ``Steps`` at stored ``(episode, position)`` ``(B, L)``; each sequence's first is ``is_first``."""
+    # Step t holds a_{t-1} and r_{t-1} (zero at an episode's start).
     before = jnp.maximum(position - 1, 0)
     started = position > 0
-    last = position == states[episode] - 1
+    prev_action = jnp.where(started[..., None], data.actions[episode, before], 0.0)
+    reward = jnp.where(started, data.rewards[episode, before], 0.0)
+    start = jnp.broadcast_to(jnp.asarray(np.arange(position.shape[1]) == 0)[None, :], position.shape)
     return dreamer_agent.Steps(
         observation=data.observations[episode, position],
-        prev_action=jnp.where(started[..., None], data.actions[episode, before], 0.0),
-        reward=jnp.where(started, data.rewards[episode, before], 0.0),
-        is_first=(position == 0) | (jnp.arange(length) == 0)[None, :],
-        is_last=last,
-        is_terminal=last & (states[episode] - 1 < horizon),  # ended by the task, not by the time limit
+        prev_action=prev_action,
+        reward=reward,
+        is_first=(position == 0) | start,
+        is_last=is_last,
+        is_terminal=is_terminal,
     )
 
 

@@ -171,8 +171,11 @@ def transition_log_likelihood(dynamics: models.DynamicsParams, inputs: jax.Array
     return jnp.sum(jnp.where(valid, terms, 0.0), axis=-1)
 
 
-def _regressed(inputs_of: Callable[[TaskTrajectory], jax.Array]) -> Callable[[TaskTrajectory], jax.Array]:
-    """``inputs_of`` with the inputs after a step that did not happen missing (NaN): those rows are not data."""
+def regressed(inputs_of: Callable[[TaskTrajectory], jax.Array]) -> Callable[[TaskTrajectory], jax.Array]:
+    """``inputs_of`` with the inputs after a step that did not happen missing (NaN): those rows are not data.
+
+    What the regression learners (TSR, OR, ROR) fit and score, for episodes that ended early.
+    """
 
     def inputs(batch: TaskTrajectory) -> jax.Array:
         if batch.transition_mask is None:
@@ -183,7 +186,7 @@ def _regressed(inputs_of: Callable[[TaskTrajectory], jax.Array]) -> Callable[[Ta
 
 
 def _heldout_score(inputs_of: Callable[[TaskTrajectory], jax.Array]):
-    inputs_of = _regressed(inputs_of)
+    inputs_of = regressed(inputs_of)
 
     def heldout_score(state: em.EMState, data: TaskTrajectory) -> jax.Array:
         return base.finite_mean(transition_log_likelihood(state.dynamics, inputs_of(data), data.actions))
@@ -192,7 +195,7 @@ def _heldout_score(inputs_of: Callable[[TaskTrajectory], jax.Array]):
 
 
 def _step(em_config: em.EMConfig, learn_reward: bool, inputs_of: Callable[[TaskTrajectory], jax.Array]):
-    inputs_of = _regressed(inputs_of)
+    inputs_of = regressed(inputs_of)
 
     def step(key: jax.Array, state: em.EMState, batch: TaskTrajectory):
         state, info = regression_step(
@@ -312,6 +315,14 @@ def observation_reward(env) -> base.RewardFn | None:
     return getattr(env, "observation_reward", None)
 
 
+def observation_inputs(env) -> Callable[[TaskTrajectory], jax.Array]:
+    """``batch -> (B, T+1, F)``: what OR and ROR regress on, the observations or their encoding."""
+    if obs_shape(env) == (env.obs_dim,):
+        return lambda batch: batch.observations
+    encode, _ = observation_encoding(env)
+    return lambda batch: encode_batch(encode, batch.observations)
+
+
 def observation_terminal(env) -> Callable[[jax.Array], jax.Array] | None:
     """Where episodes end early (``task.ends_early``), their end as a function of one (encoded) observation.
 
@@ -342,7 +353,7 @@ def observation_regression(env, em_config: em.EMConfig) -> base.ModelLearner:
     """
     flat = obs_shape(env) == (env.obs_dim,)
     encode, dim = observation_encoding(env)
-    inputs_of = (lambda batch: batch.observations) if flat else (lambda batch: encode_batch(encode, batch.observations))
+    inputs_of = observation_inputs(env)
     is_state = env.obs_dim == env.state_dim
     known = observation_reward(env)
     learn_reward = known is None

@@ -62,7 +62,6 @@ from embrl_jax import em, linalg, models
 from embrl_jax.filters import online
 from embrl_jax.learners import base, regression
 from embrl_jax.mdp import ModelMDP
-from embrl_jax.ssm import masked_observations
 from embrl_jax.task import TaskTrajectory, obs_shape
 
 
@@ -335,12 +334,7 @@ def learner(env, em_config: em.EMConfig) -> base.ModelLearner:
         rew_opt = optax.adam(em_config.reward_learning_rate)
         return RORState(params, opt.init(params), reward, rew_opt.init(reward), jnp.zeros((), jnp.int32))
 
-    def regressed(batch: TaskTrajectory) -> jax.Array:
-        """The (encoded) observations, missing after a step that did not happen."""
-        observations = batch.observations if flat else regression.encode_batch(encode, batch.observations)
-        if batch.transition_mask is None:
-            return observations
-        return jax.vmap(masked_observations)(observations, batch.transition_mask)
+    regressed = regression.regressed(regression.observation_inputs(env))  # missing after an episode's end
 
     def step(key: jax.Array, state: RORState, batch: TaskTrajectory):
         return recurrent_regression_step(
